@@ -1,0 +1,1 @@
+"""Dreamer 4 reproducibility suite."""

@@ -1,0 +1,399 @@
+"""Typed configuration: one dataclass tree, YAML + dotted overrides, named profiles.
+
+Resolution order (later wins): dataclass defaults → profile overlay
+(`dreamer4/profiles/<name>.yaml`) → YAML files given by the user → `key.sub=value` overrides.
+Every step is strict: an unknown key is an error naming the key and its closest valid
+siblings; values are checked against the field's type (ints may widen to floats, nothing
+else is coerced). Choices are `Literal` fields, never sentinel values.
+
+`config_hash` hashes the fully resolved tree (canonical JSON), so two runs with the same
+hash trained the same thing. `provenance` records where a result came from: git commit and
+dirty flag, library versions, CPU/GPU, threads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+PROFILES = ("smoke", "small", "gpu", "paper")
+PROFILE_DIR = Path(__file__).parent / "profiles"
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+class ConfigError(ValueError):
+    """A config key or value is wrong; the message names it and what was expected."""
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass
+class EnvConfig:
+    """Deterministic Crafter (`dreamer4.envs.crafter`)."""
+
+    domain: Literal["overworld", "nether"] = "overworld"
+    # Nether only: shift world generation toward stone/lava. Off → same world as overworld.
+    worldgen_shift: bool = True
+    size: int = 64  # frame height = width in pixels
+    length: int = 10000  # episode step limit (Crafter's default)
+
+
+@dataclass
+class ContractorConfig:
+    """Scripted demonstrator (`dreamer4.data.contractor`)."""
+
+    noise: float = 0.05  # probability of replacing the planned action by a random one
+    explore_prob: float = 0.002  # per-step probability of starting an exploratory segment
+    explore_steps: int = 40  # maximum length of one exploratory segment
+    # Optional: cap on milestone progress, for diverse/imperfect data. None = go for diamonds.
+    max_milestone: str | None = None
+
+
+@dataclass
+class CollectConfig:
+    """Dataset collection (`dreamer4 data collect`)."""
+
+    episodes: int = 64
+    length: int = 1000  # steps per recorded episode (≤ env.length)
+    holdout_frac: float = 0.1  # fraction of episodes in the holdout split (by episode)
+    seed: int = 0  # base world seed; episode i uses seed + i
+    workers: int = 2
+
+
+@dataclass
+class LoaderConfig:
+    """Sequence sampling (`dreamer4.data.loader`)."""
+
+    batch_size: int = 16
+    seq_len: int = 16  # T1: short batches
+    long_seq_len: int = 32  # T2: occasional long batches (> context)
+    long_every: int = 0  # every n-th batch is long; 0 = never
+    single_image_frac: float = 0.3  # share of batch items treated as single images
+    relevant_frac: float = 0.0  # share of items drawn to contain a task event
+    action_label_frac: float = 1.0  # share of train episodes (first in order) keeping action labels
+    seed: int = 0
+
+
+@dataclass
+class TransformerConfig:
+    """Block-causal space/time transformer (`dreamer4.nn.transformer`)."""
+
+    width: int = 256
+    depth: int = 4
+    heads: int = 4
+    kv_heads: int = 4  # GQA: must divide heads
+    mlp_ratio: float = 4.0
+    qk_norm: bool = True
+    softcap: float | None = 50.0  # attention-logit soft cap; None = off
+    temporal_every: int = 1  # long-context attention every n-th layer; others space-only
+    temporal_mode: Literal["dense", "time"] = "dense"
+    context: int = 16  # sliding context C in frames
+    dropout: float = 0.0
+
+
+@dataclass
+class TokenizerConfig:
+    """Causal tokenizer (`dreamer4.tokenizer`), paper §3.1 `eq:tok`."""
+
+    image_size: int = 64
+    patch: int = 8
+    num_latents: int = 32  # N_b
+    bottleneck_dim: int = 16  # D_b
+    encoder: TransformerConfig = field(default_factory=TransformerConfig)
+    decoder: TransformerConfig = field(default_factory=TransformerConfig)
+    mask_prob_max: float = 0.9  # MAE: per image p ~ U(0, mask_prob_max)
+    lpips_weight: float = 0.2
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.9, 0.95)
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+
+
+@dataclass
+class TrainConfig:
+    """One training run's loop settings (shared by every `dreamer4 train` command)."""
+
+    steps: int = 1000
+    time_budget_s: float | None = None  # stop early once this wall time is spent
+    precision: Literal["fp32", "bf16"] = "bf16"
+    eval_every: int = 200
+    ckpt_every: int = 200
+    log_every: int = 10
+    threads: int | None = None  # torch intra-op threads; None = torch's default
+
+
+@dataclass
+class Config:
+    profile: str = "small"
+    seed: int = 0
+    data_dir: str = "data/{profile}"  # `{profile}` and `{domain}` are substituted
+    runs_dir: str = "runs/{profile}"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    contractor: ContractorConfig = field(default_factory=ContractorConfig)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    loader: LoaderConfig = field(default_factory=LoaderConfig)
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def path(self, template: str) -> Path:
+        return Path(template.format(profile=self.profile, domain=self.env.domain))
+
+
+# --------------------------------------------------------------------------- merging
+
+
+def _closest(key: str, valid: typing.Iterable[str]) -> str:
+    valid = sorted(valid)
+    near = difflib.get_close_matches(key, valid, n=3, cutoff=0.5)
+    hint = f"did you mean {', '.join(repr(n) for n in near)}? " if near else ""
+    return f"{hint}valid keys: {', '.join(valid)}"
+
+
+def _check_value(value: Any, tp: Any, where: str) -> Any:
+    """Return `value` validated against type `tp` (lightly coerced: int→float, list→tuple)."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _check_value(value, arg, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{where}: {value!r} matches none of {args}")
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}")
+            return tuple(_check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        inner = args[0] if args else Any
+        items = [_check_value(v, inner, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping for section {tp.__name__}, got {value!r}")
+        return merge(tp(), value, where)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported config type {tp!r}")
+
+
+def merge(cfg: Any, data: dict, where: str = "") -> Any:
+    """Return a copy of dataclass `cfg` with the nested mapping `data` applied (strict)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(type(cfg))
+    names = {f.name for f in dataclasses.fields(cfg)}
+    updates = {}
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else str(key)
+        if key not in names:
+            raise ConfigError(f"unknown config key {path!r}; {_closest(str(key), names)}")
+        tp = hints[key]
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            updates[key] = merge(current, value, path)
+        else:
+            updates[key] = _check_value(value, tp, path)
+    return dataclasses.replace(cfg, **updates)
+
+
+def parse_overrides(overrides: typing.Iterable[str]) -> dict:
+    """`["a.b=3", "c=[1,2]"]` → nested dict; values are parsed as YAML scalars/lists."""
+    out: dict = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key.sub=value")
+        key, raw = item.split("=", 1)
+        value = yaml.safe_load(raw) if raw.strip() else ""
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r} conflicts with an earlier override of {part!r}")
+        node[parts[-1]] = value
+    return out
+
+
+def load_yaml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r}: expected a mapping at the top level")
+    return data
+
+
+def profile_overlay(profile: str) -> dict:
+    if profile not in PROFILES:
+        raise ConfigError(f"unknown profile {profile!r}; {_closest(profile, PROFILES)}")
+    return load_yaml(PROFILE_DIR / f"{profile}.yaml")
+
+
+def load_config(
+    profile: str = "small",
+    files: typing.Iterable[str | Path] = (),
+    overrides: typing.Iterable[str] = (),
+) -> Config:
+    """Resolve defaults → profile → files → dotted overrides into a validated `Config`."""
+    cfg = merge(Config(), profile_overlay(profile), f"profile {profile}")
+    cfg = dataclasses.replace(cfg, profile=profile)
+    for path in files:
+        cfg = merge(cfg, load_yaml(path), str(path))
+    cfg = merge(cfg, parse_overrides(overrides), "")
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    """Cross-field checks that a single type cannot express."""
+    for name in ("encoder", "decoder"):
+        _validate_transformer(getattr(cfg.tokenizer, name), f"tokenizer.{name}")
+    if cfg.tokenizer.image_size % cfg.tokenizer.patch:
+        raise ConfigError(
+            f"tokenizer.patch={cfg.tokenizer.patch} must divide tokenizer.image_size={cfg.tokenizer.image_size}")
+    if cfg.collect.length > cfg.env.length:
+        raise ConfigError(f"collect.length={cfg.collect.length} exceeds env.length={cfg.env.length}")
+    for key in ("single_image_frac", "relevant_frac", "action_label_frac"):
+        value = getattr(cfg.loader, key)
+        if not 0.0 <= value <= 1.0:
+            raise ConfigError(f"loader.{key}={value} must lie in [0, 1]")
+    if not 0.0 <= cfg.collect.holdout_frac < 1.0:
+        raise ConfigError(f"collect.holdout_frac={cfg.collect.holdout_frac} must lie in [0, 1)")
+
+
+def _validate_transformer(t: TransformerConfig, where: str) -> None:
+    if t.width % t.heads:
+        raise ConfigError(f"{where}.heads={t.heads} must divide {where}.width={t.width}")
+    if t.heads % t.kv_heads:
+        raise ConfigError(f"{where}.kv_heads={t.kv_heads} must divide {where}.heads={t.heads}")
+    if t.temporal_every < 1:
+        raise ConfigError(f"{where}.temporal_every={t.temporal_every} must be ≥ 1")
+    if t.context < 1:
+        raise ConfigError(f"{where}.context={t.context} must be ≥ 1")
+
+
+# --------------------------------------------------------------------------- records
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_hash(cfg: Any) -> str:
+    """Short stable hash of the resolved config (canonical JSON)."""
+    blob = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":"), default=list)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def dump_yaml(cfg: Any) -> str:
+    return yaml.safe_dump(json.loads(json.dumps(to_dict(cfg), default=list)), sort_keys=False)
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _version(module: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(module)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def provenance(extra: dict | None = None) -> dict:
+    """Where a result came from: code version, libraries, machine."""
+    import torch
+
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    record = {
+        "git_commit": _git("rev-parse", "HEAD"),
+        "git_dirty": bool(status) if status is not None else None,
+        "python": sys.version.split()[0],
+        "versions": {
+            name: _version(name)
+            for name in ("torch", "numpy", "scipy", "crafter", "lpips", "dreamer4")
+        },
+        "machine": {
+            "platform": platform.platform(),
+            "cpu": _cpu_model(),
+            "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+            "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        },
+    }
+    if extra:
+        record.update(extra)
+    return record
+
+
+def run_record(cfg: Config, **extra: Any) -> dict:
+    """Standard header of every result JSON: resolved config, its hash, provenance."""
+    return {"config": to_dict(cfg), "config_hash": config_hash(cfg), "provenance": provenance(extra)}

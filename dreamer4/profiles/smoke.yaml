@@ -1,0 +1,12 @@
+# smoke: every code path end to end in seconds on 2 CPU cores; numbers are not meaningful.
+env: {length: 10000}
+collect: {episodes: 6, length: 64, workers: 2}
+loader: {batch_size: 4, seq_len: 4, long_seq_len: 8, long_every: 4}
+tokenizer:
+  image_size: 64
+  patch: 16
+  num_latents: 8
+  bottleneck_dim: 8
+  encoder: {width: 32, depth: 1, heads: 2, kv_heads: 2, context: 4}
+  decoder: {width: 32, depth: 1, heads: 2, kv_heads: 2, context: 4}
+train: {steps: 4, eval_every: 2, ckpt_every: 2, log_every: 1, precision: fp32}
