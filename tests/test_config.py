@@ -1,0 +1,136 @@
+"""Typed config: profiles, strict merging, overrides, hashing, provenance."""
+
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+
+from dreamer4.config import (
+    PROFILES,
+    Config,
+    ConfigError,
+    config_hash,
+    load_config,
+    merge,
+    parse_overrides,
+    provenance,
+    run_record,
+)
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_every_profile_resolves(profile):
+    cfg = load_config(profile)
+    assert cfg.profile == profile
+    assert isinstance(cfg.tokenizer.encoder.width, int)
+
+
+def test_profiles_differ_in_size():
+    smoke, small = load_config("smoke"), load_config("small")
+    assert smoke.tokenizer.encoder.width < small.tokenizer.encoder.width
+    assert config_hash(smoke) != config_hash(small)
+
+
+def test_dotted_overrides_apply_and_parse_types():
+    cfg = load_config("smoke", overrides=["loader.batch_size=7", "optim.betas=[0.8, 0.9]",
+                                          "tokenizer.encoder.softcap=null", "env.domain=nether"])
+    assert cfg.loader.batch_size == 7
+    assert cfg.optim.betas == (0.8, 0.9)
+    assert cfg.tokenizer.encoder.softcap is None
+    assert cfg.env.domain == "nether"
+
+
+def test_int_widens_to_float_but_not_the_reverse():
+    cfg = load_config("smoke", overrides=["optim.lr=1"])
+    assert cfg.optim.lr == 1.0 and isinstance(cfg.optim.lr, float)
+    with pytest.raises(ConfigError, match=r"loader\.batch_size.*integer"):
+        load_config("smoke", overrides=["loader.batch_size=2.5"])
+
+
+def test_unknown_key_names_key_and_closest_valid():
+    with pytest.raises(ConfigError) as e:
+        load_config("smoke", overrides=["loader.batch_sise=3"])
+    msg = str(e.value)
+    assert "loader.batch_sise" in msg and "batch_size" in msg
+
+
+def test_unknown_section_names_closest():
+    with pytest.raises(ConfigError, match="tokenizer"):
+        load_config("smoke", overrides=["tokeniser.patch=4"])
+
+
+def test_bad_choice_lists_valid_ones():
+    with pytest.raises(ConfigError, match=r"env\.domain.*'overworld'.*'nether'"):
+        load_config("smoke", overrides=["env.domain=end"])
+
+
+def test_bool_is_not_an_int():
+    with pytest.raises(ConfigError, match="integer"):
+        load_config("smoke", overrides=["loader.batch_size=true"])
+
+
+def test_unknown_profile_is_an_error():
+    with pytest.raises(ConfigError, match="smol.*small"):
+        load_config("smol")
+
+
+def test_cross_field_validation():
+    with pytest.raises(ConfigError, match="kv_heads"):
+        load_config("smoke", overrides=["tokenizer.encoder.kv_heads=3"])
+    with pytest.raises(ConfigError, match="patch"):
+        load_config("smoke", overrides=["tokenizer.patch=7"])
+
+
+def test_yaml_file_overlay(tmp_path):
+    f = tmp_path / "x.yaml"
+    f.write_text("loader:\n  seq_len: 9\n")
+    assert load_config("smoke", files=[f]).loader.seq_len == 9
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("loader:\n  seqlen: 9\n")
+    with pytest.raises(ConfigError, match=r"seqlen.*seq_len"):
+        load_config("smoke", files=[bad])
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config("smoke", files=[tmp_path / "missing.yaml"])
+
+
+def test_override_syntax_error():
+    with pytest.raises(ConfigError, match="key.sub=value"):
+        parse_overrides(["loader.batch_size"])
+
+
+def test_hash_is_stable_and_sensitive():
+    a, b = load_config("smoke"), load_config("smoke")
+    assert config_hash(a) == config_hash(b)
+    c = merge(a, {"seed": 1})
+    assert config_hash(c) != config_hash(a)
+
+
+def test_hash_stable_across_processes():
+    code = "from dreamer4.config import load_config, config_hash; print(config_hash(load_config('smoke')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == config_hash(load_config("smoke"))
+
+
+def test_provenance_and_run_record():
+    p = provenance()
+    assert {"git_commit", "git_dirty", "versions", "machine"} <= set(p)
+    assert p["versions"]["torch"]
+    rec = run_record(load_config("smoke"), note="x")
+    assert rec["config"]["profile"] == "smoke" and rec["provenance"]["note"] == "x"
+    assert len(rec["config_hash"]) == 12
+
+
+def test_defaults_are_a_valid_tree():
+    # Every field has a default, so the bare dataclass tree is a complete config.
+    cfg = Config()
+    assert dataclasses.asdict(cfg)["tokenizer"]["encoder"]["width"] > 0
+
+
+def test_cli_config_show_and_error(capsys):
+    from dreamer4.cli import main
+
+    assert main(["config", "show", "--profile", "smoke", "loader.seq_len=5"]) == 0
+    assert "seq_len: 5" in capsys.readouterr().out
+    assert main(["config", "show", "--profile", "smoke", "loader.seqlen=5"]) == 2
+    assert "seq_len" in capsys.readouterr().err
