@@ -65,27 +65,43 @@ class ContractorConfig:
 
 @dataclass
 class CollectConfig:
-    """Dataset collection (`dreamer4 data collect`)."""
+    """Dataset collection (`dreamer4 data collect`, `dreamer4.data.collect`)."""
 
-    episodes: int = 64
-    length: int = 1000  # steps per recorded episode (≤ env.length)
-    holdout_frac: float = 0.1  # fraction of episodes in the holdout split (by episode)
+    episodes: int = 64  # per domain; raising it later extends a dataset (resumable)
+    length: int = 1000  # steps per recorded episode (≤ env.length); an episode ends early at death
+    holdout_frac: float = 0.1  # fraction of episodes in the holdout split (by episode, periodic)
     seed: int = 0  # base world seed; episode i uses seed + i
-    workers: int = 2
+    workers: int = 2  # spawned worker processes; ≤ 1 records in the calling process
+    policy: Literal["contractor", "random"] = "contractor"  # who plays the recorded episodes
+
+    def __post_init__(self):
+        for key, low in (("episodes", 0), ("length", 1), ("workers", 0)):
+            if getattr(self, key) < low:
+                raise ConfigError(f"collect.{key}={getattr(self, key)} must be ≥ {low}")
 
 
 @dataclass
 class LoaderConfig:
-    """Sequence sampling (`dreamer4.data.loader`)."""
+    """Sequence sampling (`dreamer4.data.loader`); see docs/data.md."""
 
     batch_size: int = 16
     seq_len: int = 16  # T1: short batches
     long_seq_len: int = 32  # T2: occasional long batches (> context)
     long_every: int = 0  # every n-th batch is long; 0 = never
-    single_image_frac: float = 0.3  # share of batch items treated as single images
+    length_schedule: Literal["alternating", "long"] = "alternating"  # "long": only T2 (finetuning)
+    single_image_frac: float = 0.3  # share of uniform items flagged as single images (no time)
     relevant_frac: float = 0.0  # share of items drawn to contain a task event
-    action_label_frac: float = 1.0  # share of train episodes (first in order) keeping action labels
+    tasks: list[str] | None = None  # events that define relevance / task ids; None = all achievements
+    action_label_frac: float = 1.0  # share of train frames (first episodes in order) keeping action labels
+    action_label_domains: list[Literal["overworld", "nether"]] | None = None  # None = every domain
     seed: int = 0
+
+    def __post_init__(self):
+        for key in ("batch_size", "seq_len", "long_seq_len"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"loader.{key}={getattr(self, key)} must be ≥ 1")
+        if self.long_every < 0:
+            raise ConfigError(f"loader.long_every={self.long_every} must be ≥ 0 (0 = never)")
 
 
 @dataclass
@@ -102,30 +118,113 @@ class TransformerConfig:
     temporal_every: int = 1  # long-context attention every n-th layer; others space-only
     temporal_mode: Literal["dense", "time"] = "dense"
     context: int = 16  # sliding context C in frames
-    dropout: float = 0.0
+    dropout: float = 0.0  # residual dropout on the attention and MLP branches
+    rope_base: float = 10000.0  # RoPE frequency base (time and grid axes)
 
 
 @dataclass
 class TokenizerConfig:
-    """Causal tokenizer (`dreamer4.tokenizer`), paper §3.1 `eq:tok`."""
+    """Causal tokenizer (`dreamer4.tokenizer`), paper §3.1 `eq:tok`; trained by
+    `dreamer4.train.tokenizer` (docs/tokenizer.md)."""
 
-    image_size: int = 64
+    image_size: int = 64  # frame width in pixels (= height unless image_height is set)
+    image_height: int | None = None  # height of non-square frames (paper: 360); None = square
+    pad_height: int = 0  # zero rows added below each frame before patchifying (paper: 24 → 384)
     patch: int = 8
     num_latents: int = 32  # N_b
     bottleneck_dim: int = 16  # D_b
     encoder: TransformerConfig = field(default_factory=TransformerConfig)
     decoder: TransformerConfig = field(default_factory=TransformerConfig)
-    mask_prob_max: float = 0.9  # MAE: per image p ~ U(0, mask_prob_max)
-    lpips_weight: float = 0.2
+    mask_prob_max: float = 0.9  # MAE: per image p ~ U(0, mask_prob_max); 0 = no masking
+    lpips_weight: float = 0.2  # eq:tok; 0 = MSE only (LPIPS is then not computed at all)
+    lpips_backbone: Literal["auto", "pretrained", "random"] = "auto"  # auto: pretrained iff cached
+    loss_rms_rate: float = 0.01  # EMA rate of each loss term's running RMS (≈ 1/rate steps)
+    # Training batches: (batch_size, seq_len) clips from the train split. The tokenizer draws its
+    # own (short) clips; `loader.*` shapes the dynamics' batches.
+    batch_size: int = 16
+    seq_len: int = 4
+    eval_clips: int = 32  # fixed holdout clips of seq_len frames for the periodic PSNR/SSIM
+
+    def __post_init__(self):
+        height = (self.image_height or self.image_size) + self.pad_height
+        if height % self.patch or self.image_size % self.patch:
+            raise ConfigError(f"tokenizer.patch={self.patch} must divide the padded frame "
+                              f"{height}×{self.image_size} (image_height + pad_height × image_size)")
+        if not 0.0 <= self.mask_prob_max < 1.0:
+            raise ConfigError(f"tokenizer.mask_prob_max={self.mask_prob_max} must lie in [0, 1)")
+        if not 0.0 < self.loss_rms_rate <= 1.0:
+            raise ConfigError(f"tokenizer.loss_rms_rate={self.loss_rms_rate} must lie in (0, 1]")
+        for key in ("batch_size", "seq_len", "eval_clips", "num_latents", "bottleneck_dim"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"tokenizer.{key}={getattr(self, key)} must be ≥ 1")
+
+
+@dataclass
+class DynamicsConfig:
+    """Interactive dynamics model (`dreamer4.dynamics`), paper §3.2; see docs/dynamics.md.
+
+    Per frame the transformer sees `action_tokens` action tokens, one shortcut token (τ, d),
+    `registers` register tokens, `spatial_tokens` latent tokens and `agent_tokens` agent tokens."""
+
+    spatial_tokens: int = 32  # N_z: the tokenizer's N_b·D_b values per frame are reshaped to N_z tokens
+    channels: int | None = None  # values per spatial token; None = N_b·D_b / N_z (checked when built)
+    registers: int = 4  # S_r learned register tokens per frame (0 = the cascade rows before registers)
+    action_tokens: int = 1  # S_a tokens per frame; every action component is encoded into all S_a
+    agent_tokens: int = 0  # agent-token slot (agent phases); nothing else attends to it; 0 = no slot
+    action_space: Literal["crafter", "keyboard_mouse", "continuous7"] = "crafter"  # `dreamer4.actions`
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+
+
+@dataclass
+class ObjectiveConfig:
+    """Dynamics objective (`dreamer4.objectives`), paper §2 and `eq:dyn`. Each field is a cascade row
+    of `tab:ablations`; the defaults are the final Dreamer 4 objective (shortcut forcing, x-prediction,
+    x-loss, ramp weight)."""
+
+    shortcut: bool = True  # shortcut model (d-conditioning + bootstrap loss); False = diffusion forcing
+    prediction: Literal["v", "x"] = "x"  # the network predicts velocity v or clean latents ẑ1
+    loss_space: Literal["v", "x"] = "x"  # flow/bootstrap terms measured in v-space or x-space
+    ramp: bool = True  # per-frame weight w(τ) = 0.9τ + 0.1; False = uniform weight
+    k_max: int = 64  # finest step d_min = 1/k_max (power of two); grid of τ and of d
+
+    def __post_init__(self):
+        if self.k_max < 1 or self.k_max & (self.k_max - 1):
+            raise ConfigError(f"objective.k_max={self.k_max} must be a power of two")
+
+
+@dataclass
+class SamplingConfig:
+    """Interactive generation (`dreamer4.sampling`), paper §3.2 "At inference time"."""
+
+    steps: int = 4  # K network passes per frame with step d = 1/K; must divide objective.k_max
+    # τ_ctx: signal level past frames are re-noised to before they enter the context. τ = 1 is
+    # clean, so 0.9 means 10% noise. The paper writes "τ_ctx = 0.1", which under its own convention
+    # would be 90% noise; the intent is slight corruption (DESIGN §6). Snapped to the K_max grid of
+    # the discrete τ embedding (0.9 → 58/64 ≈ 0.906 at K_max = 64).
+    context_signal: float = 0.9
+    eval_rollouts: int = 2  # holdout rollouts per evaluation during dynamics training
+    eval_context: int = 4  # holdout context frames given to each rollout (≤ transformer context)
+    eval_frames: int = 8  # frames generated per rollout
+
+    def __post_init__(self):
+        if self.steps < 1:
+            raise ConfigError(f"sampling.steps={self.steps} must be ≥ 1")
+        if not 0.0 <= self.context_signal <= 1.0:
+            raise ConfigError(f"sampling.context_signal={self.context_signal} must lie in [0, 1] (1 = clean)")
 
 
 @dataclass
 class OptimConfig:
+    """AdamW with linear warmup then cosine decay (`dreamer4.train.loop`)."""
+
     lr: float = 3e-4
-    weight_decay: float = 0.01
+    weight_decay: float = 0.01  # on matrices only; norm gains and biases are not decayed
     betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
     warmup_steps: int = 100
-    grad_clip: float = 1.0
+    schedule: Literal["cosine", "constant"] = "cosine"  # after warmup
+    min_lr_ratio: float = 0.1  # cosine ends at lr * min_lr_ratio
+    grad_clip: float = 1.0  # max global gradient norm
 
 
 @dataclass
@@ -133,8 +232,11 @@ class TrainConfig:
     """One training run's loop settings (shared by every `dreamer4 train` command)."""
 
     steps: int = 1000
-    time_budget_s: float | None = None  # stop early once this wall time is spent
-    precision: Literal["fp32", "bf16"] = "bf16"
+    # Stop once this much wall time (training + eval + checkpoints, summed over resumes) is
+    # spent; the cosine schedule then anneals by elapsed/time_budget_s. None = steps only.
+    time_budget_s: float | None = None
+    precision: Literal["fp32", "bf16"] = "bf16"  # bf16 = torch.autocast around the forward
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # auto = cuda if available
     eval_every: int = 200
     ckpt_every: int = 200
     log_every: int = 10
@@ -152,6 +254,9 @@ class Config:
     collect: CollectConfig = field(default_factory=CollectConfig)
     loader: LoaderConfig = field(default_factory=LoaderConfig)
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 

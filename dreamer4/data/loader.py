@@ -1,0 +1,275 @@
+"""Sequence sampling for world-model and agent training (paper §3.2, §4 "Offline setting").
+
+`SequenceLoader(dataset, cfg.loader, split)` loads the split's episodes into RAM once (uint8
+frames in one contiguous array) and draws batches with vectorised numpy indexing. Batch `i` is
+a pure function of `(cfg.seed, rank, i)`: `loader.batch(i)` gives random access, so a resumed
+run continues the exact batch stream, and DDP ranks draw disjoint streams via `rank`.
+
+Dimension letters: B batch items, T frames per item, H, W pixels, E event columns.
+
+Batch dict (torch tensors):
+
+    image         (B, T, H, W, 3) uint8
+    action        (B, T) int64     action[t] produced frame t (recorded convention); 0 where masked
+    action_mask   (B, T) bool      False where the label is hidden: episodes without labels, and
+                                   every episode's reset frame (no action led to it)
+    reward        (B, T) float32   env reward on entering frame t
+    done          (B, T) bool      the episode terminated on entering frame t (death/time limit)
+    events        (B, T, E) bool   columns = `loader.event_names` (all achievements)
+    task          (B,) int64       index into `loader.tasks`: relevant items → the task whose event
+                                   the window contains; uniform items → a uniformly random task
+    task_reward   (B, T) float32   1 where the item's task event fires (paper: sparse task reward)
+    relevant      (B,) bool        item drawn to contain a task event (BC / reward half)
+    single_image  (B,) bool        treat the item's T frames as T separate images (the model masks
+                                   attention across time); only uniform items are flagged
+    episode       (B,) int64       index into `loader.episodes`
+    start         (B,) int64       first frame of the window within its episode
+
+Choices (see docs/data.md):
+- Uniform items: windows of T frames uniform over all valid windows of all episodes (a window
+  never crosses episodes; episodes shorter than T frames are skipped for that T).
+- Relevant items (`relevant_frac`): a task-event occurrence (frame n, task k) is drawn uniformly
+  among the split's occurrences of `cfg.tasks` (None = every achievement), then the window start
+  uniformly among windows that contain the transition that fired it (frames n-1 and n).
+- Per-batch counts use stochastic rounding: `n = floor(B·f) + Bernoulli(frac(B·f))`, so every
+  batch has the nearest counts and the long-run share is exactly `f` even at B = 1. Items are
+  laid out `[relevant | uniform sequences | single images]`; `single_image_frac` is the share of
+  the *uniform* items (relevant items exist for temporal losses and are never flagged).
+- Action labels (train split only; the holdout always keeps labels, for evaluation): episodes
+  in `cfg.action_label_domains` (None = all) are eligible, and the shortest-error *prefix* of the
+  eligible episodes in dataset order whose frames come nearest to `action_label_frac` of the
+  eligible frames keeps labels — the paper keeps "the first hours", not a random subset.
+- Lengths: batch i is long (T2 = `long_seq_len`) iff `length_schedule == "long"` or
+  `long_every > 0 and (i + 1) % long_every == 0`; otherwise T1 = `seq_len`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+import torch
+
+from dreamer4.config import ConfigError, LoaderConfig
+from dreamer4.data.episodes import DOMAINS, SPLITS, Dataset, DatasetError, EpisodeInfo
+
+
+def stochastic_round(x: float, rng: np.random.Generator) -> int:
+    """floor(x) + Bernoulli(x - floor(x)): unbiased integer count."""
+    base = int(np.floor(x))
+    return base + int(rng.random() < x - base)
+
+
+def labeled_prefix(frames: np.ndarray, frac: float) -> int:
+    """How many leading episodes (of sizes `frames`) come nearest to `frac` of all frames."""
+    cum = np.concatenate([[0], np.cumsum(frames)])
+    return int(np.argmin(np.abs(cum - frac * cum[-1])))  # ties → fewer episodes
+
+
+class _Windows:
+    """Valid window starts for one length T (global frame indices into the loader's arrays)."""
+
+    def __init__(self, loader: "SequenceLoader", T: int):
+        starts, frames = loader.ep_start[:-1], loader.ep_frames
+        counts = np.maximum(frames - T + 1, 0)
+        if counts.sum() == 0:
+            raise DatasetError(f"no {loader.split!r} episode has T={T} frames (longest has "
+                               f"{int(frames.max())}); lower the sequence length or collect longer episodes")
+        self.T, self._starts = T, starts
+        self.cum = np.concatenate([[0], np.cumsum(counts)])  # (episodes + 1,)
+        self.total = int(self.cum[-1])
+        # Relevant windows: occurrences (frame n, task k) with a window holding frames n-1 and n.
+        n, k = loader.occ_frame, loader.occ_task
+        ep = loader.occ_episode
+        lo = np.maximum(starts[ep], n - T + 1)
+        hi = np.minimum(n - 1, starts[ep] + frames[ep] - T)
+        keep = hi >= lo
+        self.rel_lo, self.rel_count, self.rel_task = lo[keep], (hi - lo + 1)[keep], k[keep]
+
+    def uniform(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        u = rng.integers(self.total, size=n)
+        e = np.searchsorted(self.cum, u, side="right") - 1
+        return self._starts[e] + (u - self.cum[e])
+
+    def relevant(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+        j = rng.integers(len(self.rel_lo), size=n)
+        return self.rel_lo[j] + rng.integers(self.rel_count[j]), self.rel_task[j]
+
+
+class SequenceLoader:
+    """Batches of sequences from one split of a dataset; see the module docstring."""
+
+    def __init__(self, dataset: Dataset | str | Path, cfg: LoaderConfig, split: str = "train", *,
+                 domains: Iterable[str] | None = None, rank: int = 0,
+                 device: torch.device | str | None = None):
+        ds = dataset if isinstance(dataset, Dataset) else Dataset.open(dataset)
+        if split not in SPLITS:
+            raise ConfigError(f"split {split!r} is not one of {', '.join(SPLITS)}")
+        if cfg.length_schedule == "alternating" and cfg.long_every and cfg.long_seq_len < cfg.seq_len:
+            raise ConfigError(f"loader.long_seq_len={cfg.long_seq_len} must be ≥ loader.seq_len={cfg.seq_len}")
+        self.dataset, self.cfg, self.split, self.rank = ds, cfg, split, rank
+        self.device = torch.device(device) if device is not None else None
+        domains = None if domains is None else tuple(domains)
+        for d in domains or ():
+            if d not in DOMAINS:
+                raise ConfigError(f"domain {d!r} is not one of {', '.join(DOMAINS)}")
+        self.episodes: list[EpisodeInfo] = ds.select(split, domains)
+        if not self.episodes:
+            raise DatasetError(f"dataset {str(ds.root)!r} has no {split!r} episodes"
+                               + (f" in domains {list(domains)}" if domains else ""))
+        self._load()
+        self.tasks = self._resolve_tasks(cfg.tasks)
+        self.labeled = self._label_mask()  # (episodes,) bool
+        self.action_mask_frames = self.labeled[self.frame_episode] & ~self.is_first  # (N,)
+        self._task_cols = np.array([self.event_names.index(t) for t in self.tasks], np.int64)
+        occ_frame, occ_task = np.nonzero(self.events[:, self._task_cols])
+        self.occ_frame, self.occ_task = occ_frame.astype(np.int64), occ_task.astype(np.int64)
+        self.occ_episode = self.frame_episode[self.occ_frame]
+        self._windows: dict[int, _Windows] = {}
+        lengths = {cfg.long_seq_len} if cfg.length_schedule == "long" else {cfg.seq_len}
+        if cfg.length_schedule == "alternating" and cfg.long_every:
+            lengths.add(cfg.long_seq_len)
+        for T in sorted(lengths):
+            self.windows(T)  # fail at construction, not at batch 1000
+        if cfg.relevant_frac > 0:
+            for T, w in self._windows.items():
+                if len(w.rel_lo) == 0:
+                    raise DatasetError(
+                        f"loader.relevant_frac={cfg.relevant_frac} but the {split!r} split has no "
+                        f"window of T={T} frames containing an event of {list(self.tasks)}")
+
+    # ------------------------------------------------------------------ setup
+
+    def _load(self) -> None:
+        """Read every episode once into contiguous arrays (`N` = total frames)."""
+        frames = np.array([e.frames for e in self.episodes], np.int64)
+        self.ep_frames = frames
+        self.ep_start = np.concatenate([[0], np.cumsum(frames)])  # (episodes + 1,)
+        n = int(self.ep_start[-1])
+        first = self.dataset.read(self.episodes[0])
+        self.event_names: tuple[str, ...] = first.event_names
+        H, W = first.image.shape[1:3]
+        self.image = np.empty((n, H, W, 3), np.uint8)
+        self.action = np.empty(n, np.int64)
+        self.reward = np.empty(n, np.float32)
+        self.done = np.empty(n, bool)
+        self.events = np.empty((n, len(self.event_names)), bool)
+        for i, info in enumerate(self.episodes):
+            ep = first if i == 0 else self.dataset.read(info)
+            if ep.event_names != self.event_names or ep.image.shape[1:3] != (H, W):
+                raise DatasetError(f"episode {info.file!r} has frames {ep.image.shape[1:3]} / events "
+                                   f"{len(ep.event_names)}, unlike the first episode's {(H, W)} / "
+                                   f"{len(self.event_names)}")
+            sl = slice(self.ep_start[i], self.ep_start[i + 1])
+            self.image[sl], self.action[sl], self.reward[sl] = ep.image, ep.action, ep.reward
+            self.done[sl], self.events[sl] = ep.done, ep.events
+            del ep
+        self.frame_episode = np.repeat(np.arange(len(self.episodes)), frames)  # (N,)
+        self.is_first = np.zeros(n, bool)
+        self.is_first[self.ep_start[:-1]] = True
+
+    def _resolve_tasks(self, tasks: list[str] | None) -> tuple[str, ...]:
+        if tasks is None:
+            return self.event_names
+        unknown = [t for t in tasks if t not in self.event_names]
+        if unknown:
+            raise ConfigError(f"loader.tasks: unknown events {unknown}; valid: {', '.join(self.event_names)}")
+        if not tasks and self.cfg.relevant_frac > 0:
+            raise ConfigError("loader.tasks is empty but loader.relevant_frac > 0")
+        return tuple(tasks)
+
+    def _label_mask(self) -> np.ndarray:
+        labeled = np.zeros(len(self.episodes), bool)
+        if self.split != "train":
+            labeled[:] = True  # holdout keeps labels: evaluation conditions on true actions
+            return labeled
+        doms = self.cfg.action_label_domains
+        eligible = np.array([doms is None or e.domain in doms for e in self.episodes])
+        idx = np.flatnonzero(eligible)
+        k = labeled_prefix(self.ep_frames[idx], self.cfg.action_label_frac) if len(idx) else 0
+        labeled[idx[:k]] = True
+        return labeled
+
+    # ------------------------------------------------------------------ sampling
+
+    def windows(self, T: int) -> _Windows:
+        if T not in self._windows:
+            self._windows[T] = _Windows(self, T)
+        return self._windows[T]
+
+    def seq_len(self, index: int) -> int:
+        """T for batch `index` under the length schedule."""
+        c = self.cfg
+        if c.length_schedule == "long" or (c.long_every and (index + 1) % c.long_every == 0):
+            return c.long_seq_len
+        return c.seq_len
+
+    def sample_indices(self, index: int) -> dict[str, np.ndarray]:
+        """The numpy layout of batch `index`: global window starts, flags, tasks."""
+        c = self.cfg
+        rng = np.random.default_rng([c.seed, self.rank, index])
+        T, B = self.seq_len(index), c.batch_size
+        w = self.windows(T)
+        n_rel = stochastic_round(B * c.relevant_frac, rng) if c.relevant_frac > 0 else 0
+        n_uni = B - n_rel
+        n_single = stochastic_round(n_uni * c.single_image_frac, rng)
+        rel_start, rel_task = w.relevant(rng, n_rel) if n_rel else (np.zeros(0, np.int64),) * 2
+        uni_start = w.uniform(rng, n_uni)
+        uni_task = rng.integers(len(self.tasks), size=n_uni) if self.tasks else np.zeros(n_uni, np.int64)
+        start = np.concatenate([rel_start, uni_start]).astype(np.int64)
+        relevant = np.arange(B) < n_rel
+        single = np.arange(B) >= B - n_single
+        return {"start": start, "task": np.concatenate([rel_task, uni_task]).astype(np.int64),
+                "relevant": relevant, "single_image": single, "T": np.int64(T)}
+
+    def batch(self, index: int) -> dict[str, torch.Tensor]:
+        """Batch number `index` (deterministic in `cfg.seed`, `rank`, `index`)."""
+        s = self.sample_indices(index)
+        T = int(s["T"])
+        idx = s["start"][:, None] + np.arange(T)  # (B, T) global frame indices
+        episode = self.frame_episode[s["start"]]
+        events = self.events[idx]  # (B, T, E)
+        if self.tasks:
+            cols = self._task_cols[s["task"]]
+            task_reward = np.take_along_axis(events, cols[:, None, None], axis=2)[..., 0]
+        else:
+            task_reward = np.zeros(idx.shape, bool)
+        mask = self.action_mask_frames[idx]
+        out = {
+            "image": self.image[idx],
+            "action": np.where(mask, self.action[idx], 0),
+            "action_mask": mask,
+            "reward": self.reward[idx],
+            "done": self.done[idx],
+            "events": events,
+            "task": s["task"],
+            "task_reward": task_reward.astype(np.float32),
+            "relevant": s["relevant"],
+            "single_image": s["single_image"],
+            "episode": episode.astype(np.int64),
+            "start": s["start"] - self.ep_start[episode],
+        }
+        batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
+        if self.device is not None:
+            batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        return batch
+
+    def iterate(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
+        """Batches `start, start+1, …` (resume a run at its step: `iterate(step)`)."""
+        i = start
+        while stop is None or i < stop:
+            yield self.batch(i)
+            i += 1
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        return self.iterate()
+
+    @property
+    def frames(self) -> int:
+        return int(self.ep_start[-1])
+
+    def __repr__(self) -> str:
+        return (f"SequenceLoader({str(self.dataset.root)!r}, split={self.split!r}, "
+                f"episodes={len(self.episodes)}, frames={self.frames}, labeled={int(self.labeled.sum())}, "
+                f"tasks={len(self.tasks)}, B={self.cfg.batch_size}, T={self.cfg.seq_len}/{self.cfg.long_seq_len})")

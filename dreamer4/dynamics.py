@@ -1,0 +1,240 @@
+"""The interactive dynamics model (paper §3.2 "Architecture", `fig:model` b).
+
+A block-causal space/time transformer (`dreamer4.nn.Transformer`) over interleaved per-frame token
+blocks. The tokenizer's representation z (B, T, N_b, D_b) in [−1, 1] is reshaped to N_z spatial
+tokens of N_b·D_b / N_z channels and projected linearly to the model width. Per frame, in order:
+
+    action   S_a tokens  `dreamer4.actions.ActionEncoder` (components summed + learned embedding)
+    shortcut 1 token     discrete embeddings of τ (index τ·K_max) and d (index log2(1/d)),
+                         concatenated and projected
+    register S_r tokens  learned (omitted when S_r = 0)
+    spatial  N_z tokens  linear projection of z_τ + a learned embedding per slot
+    agent    A tokens    optional slot for the agent phases: it attends to every group, no other
+                         group attends to it (in space or time), so the task cannot leak into
+                         the world model's predictions (§3.3)
+
+The output per spatial token is projected back to its channels and reshaped to (B, T, N_b, D_b):
+a velocity or a clean-latent estimate, as `ObjectiveConfig.prediction` says (the model does not
+care which; `dreamer4.objectives` interprets it).
+
+Notable choices
+- Spatial slots get a learned position embedding: the latents carry no image grid, and the
+  transformer's RoPE gives grid-less tokens no spatial rotation, so without it space attention
+  could not tell slots apart.
+- Single images (`single_image` (B,) True, ~30% of a batch, DESIGN §5): such an item's T frames
+  are run as B·T independent one-frame sequences (tokens reshaped (B, T) → (B·T, 1)), so they have
+  no temporal context at all — equivalent to masking their attention across time, without
+  needing a per-item mask in the transformer. Their action labels are dropped (the action that
+  led to a frame is meaningless without the frame before it); so the model also learns the
+  unconditional "no context, no action" case that starts a generation without context.
+- τ and d are taken as floats and must lie on the K_max grid (τ ∈ {0, 1/K_max, …, 1}, d = 1/k for
+  k ∈ {1, 2, …, K_max}); anything else is an error that names the value.
+
+Dimension letters: B batch, T frames, N_b × D_b the tokenizer bottleneck, N_z spatial tokens,
+C channels per spatial token, S tokens per frame, D model width, A agent tokens.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from dreamer4.actions import ActionEncoder, ActionValue, get_action_space
+from dreamer4.config import Config, ConfigError, DynamicsConfig, TransformerConfig
+from dreamer4.nn import KVCache, TokenLayout, Transformer
+
+
+class DynamicsOutput(NamedTuple):
+    pred: Tensor  # (B, T, N_b, D_b): v̂ or ẑ1 per the objective's parameterization
+    agent: Tensor | None  # (B, T, A, D) agent-token outputs, None without an agent slot
+
+
+def resolve_channels(spatial_tokens: int, channels: int | None, latent_tokens: int, latent_dim: int) -> int:
+    """Channels per spatial token; N_z · C must equal the tokenizer's N_b · D_b."""
+    total = latent_tokens * latent_dim
+    if spatial_tokens < 1:
+        raise ConfigError(f"dynamics.spatial_tokens={spatial_tokens} must be ≥ 1")
+    if channels is None:
+        if total % spatial_tokens:
+            raise ConfigError(
+                f"dynamics.spatial_tokens={spatial_tokens} must divide the tokenizer's N_b·D_b = "
+                f"{latent_tokens}·{latent_dim} = {total} (the representation is reshaped to N_z tokens)")
+        return total // spatial_tokens
+    if spatial_tokens * channels != total:
+        raise ConfigError(
+            f"dynamics.spatial_tokens·channels = {spatial_tokens}·{channels} = {spatial_tokens * channels} "
+            f"must equal the tokenizer's N_b·D_b = {latent_tokens}·{latent_dim} = {total}")
+    return channels
+
+
+class DynamicsModel(nn.Module):
+    """f_θ(z_τ, τ, d, a) → per-spatial-token prediction. Arguments = `DynamicsConfig` fields plus
+    the tokenizer's bottleneck shape and K_max (`from_config` fills them from a `Config`)."""
+
+    def __init__(
+        self,
+        latent_tokens: int,
+        latent_dim: int,
+        k_max: int,
+        spatial_tokens: int = 32,
+        channels: int | None = None,
+        registers: int = 4,
+        action_tokens: int = 1,
+        agent_tokens: int = 0,
+        action_space: str = "crafter",
+        transformer: TransformerConfig | None = None,
+    ):
+        super().__init__()
+        transformer = transformer or TransformerConfig()
+        if k_max < 1 or k_max & (k_max - 1):
+            raise ConfigError(f"objective.k_max={k_max} must be a power of two")
+        for name, value in (("registers", registers), ("agent_tokens", agent_tokens)):
+            if value < 0:
+                raise ConfigError(f"dynamics.{name}={value} must be ≥ 0")
+        self.latent_tokens, self.latent_dim, self.k_max = latent_tokens, latent_dim, k_max
+        self.spatial_tokens = spatial_tokens
+        self.channels = resolve_channels(spatial_tokens, channels, latent_tokens, latent_dim)
+        self.registers, self.action_tokens, self.agent_tokens = registers, action_tokens, agent_tokens
+        self.space = get_action_space(action_space)
+        D = self.width = transformer.width
+
+        self.transformer = Transformer.from_config(transformer)
+        self.context = self.transformer.context
+        groups = [("action", action_tokens), ("shortcut", 1)]
+        if registers:
+            groups.append(("register", registers))
+        groups.append(("spatial", spatial_tokens))
+        world = [name for name, _ in groups]
+        if agent_tokens:
+            groups.append(("agent", agent_tokens))
+        attend = {name: world for name in world}
+        if agent_tokens:
+            attend["agent"] = world + ["agent"]  # agents read everything; nothing reads agents
+        self.layout = TokenLayout(groups, attend)
+        self._slices = {name: self.layout.slice(name) for name, _ in groups}
+
+        self.action_encoder = ActionEncoder(self.space, action_tokens, D)
+        self.levels = int(math.log2(k_max)) + 1  # d ∈ {1, 1/2, …, 1/K_max}
+        self.tau_embed = nn.Embedding(k_max + 1, D // 2)  # τ ∈ {0, 1/K_max, …, 1}
+        self.d_embed = nn.Embedding(self.levels, D - D // 2)
+        self.shortcut_proj = nn.Linear(D, D)
+        self.register_tokens = nn.Parameter(torch.randn(registers, D) * 0.02) if registers else None
+        self.spatial_in = nn.Linear(self.channels, D)
+        self.spatial_pos = nn.Parameter(torch.randn(spatial_tokens, D) * 0.02)
+        self.agent_tokens_init = nn.Parameter(torch.randn(agent_tokens, D) * 0.02) if agent_tokens else None
+        self.spatial_out = nn.Linear(D, self.channels)
+        for emb in (self.tau_embed, self.d_embed):
+            nn.init.normal_(emb.weight, std=0.02)
+        nn.init.zeros_(self.spatial_out.weight)  # start at a zero prediction (DiT-style zero init)
+        nn.init.zeros_(self.spatial_out.bias)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> DynamicsModel:
+        return cls(latent_tokens=cfg.tokenizer.num_latents, latent_dim=cfg.tokenizer.bottleneck_dim,
+                   k_max=cfg.objective.k_max, **{f.name: getattr(cfg.dynamics, f.name)
+                                                 for f in dataclasses.fields(DynamicsConfig)})
+
+    # ----------------------------------------------------------------------- indices
+
+    def tau_index(self, tau: Tensor) -> Tensor:
+        idx = torch.round(tau * self.k_max)
+        bad = ((idx - tau * self.k_max).abs() > 1e-3) | (idx < 0) | (idx > self.k_max)
+        if bool(bad.any()):
+            raise ValueError(f"signal level τ={float(tau[bad][0]):.6g} is not on the K_max={self.k_max} "
+                             f"grid {{0, 1/{self.k_max}, …, 1}}")
+        return idx.long()
+
+    def d_index(self, d: Tensor) -> Tensor:
+        k = 1.0 / d.clamp_min(1e-12)
+        idx = torch.round(torch.log2(k))
+        bad = ((2.0 ** idx - k).abs() > 1e-3 * k) | (idx < 0) | (idx >= self.levels)
+        if bool(bad.any()):
+            raise ValueError(f"step size d={float(d[bad][0]):.6g} is not 1/k for k ∈ {{1, 2, 4, …, {self.k_max}}}")
+        return idx.long()
+
+    # ----------------------------------------------------------------------- tokens
+
+    def embed(self, z: Tensor, tau: Tensor, d: Tensor, action: ActionValue | None = None,
+              action_mask: Tensor | None = None, agent: Tensor | None = None) -> Tensor:
+        """Inputs → tokens (B, T, S, D)."""
+        B, T = z.shape[:2]
+        if z.shape[2:] != (self.latent_tokens, self.latent_dim):
+            raise ValueError(f"z must be (B, T, N_b={self.latent_tokens}, D_b={self.latent_dim}), "
+                             f"got {tuple(z.shape)}")
+        if tau.shape != (B, T) or d.shape != (B, T):
+            raise ValueError(f"tau {tuple(tau.shape)} and d {tuple(d.shape)} must be (B, T) = {(B, T)}")
+        dtype = self.spatial_pos.dtype
+        spatial = self.spatial_in(z.reshape(B, T, self.spatial_tokens, self.channels).to(dtype)) + self.spatial_pos
+        sc = torch.cat((self.tau_embed(self.tau_index(tau)), self.d_embed(self.d_index(d))), dim=-1)
+        parts = [self.action_encoder(action, action_mask, (B, T)).to(spatial.dtype),
+                 self.shortcut_proj(sc)[:, :, None]]
+        if self.registers:
+            parts.append(self.register_tokens.expand(B, T, -1, -1))
+        parts.append(spatial)
+        if self.agent_tokens:
+            if agent is None:
+                agent = self.agent_tokens_init.expand(B, T, -1, -1)
+            elif agent.shape != (B, T, self.agent_tokens, self.width):
+                raise ValueError(f"agent inputs must be (B, T, A={self.agent_tokens}, D={self.width}), "
+                                 f"got {tuple(agent.shape)}")
+            parts.append(agent.to(spatial.dtype))
+        elif agent is not None:
+            raise ValueError("agent inputs given but the model has no agent slot (dynamics.agent_tokens=0)")
+        return torch.cat([p.to(spatial.dtype) for p in parts], dim=2)
+
+    def readout(self, h: Tensor) -> DynamicsOutput:
+        B, T = h.shape[:2]
+        pred = self.spatial_out(h[:, :, self._slices["spatial"]])  # (B, T, N_z, C)
+        pred = pred.reshape(B, T, self.latent_tokens, self.latent_dim)
+        agent = h[:, :, self._slices["agent"]] if self.agent_tokens else None
+        return DynamicsOutput(pred, agent)
+
+    # ----------------------------------------------------------------------- forward
+
+    def forward(self, z: Tensor, tau: Tensor, d: Tensor, action: ActionValue | None = None,
+                action_mask: Tensor | None = None, single_image: Tensor | None = None,
+                agent: Tensor | None = None, cache: KVCache | None = None, write: bool = False) -> DynamicsOutput:
+        """z_τ (B, T, N_b, D_b), τ and d (B, T) → prediction (B, T, N_b, D_b) (+ agent outputs).
+
+        action: values of the action space with leading dims (B, T) (see `dreamer4.actions`);
+            None = unlabeled. action_mask (B, T): False = unlabeled step.
+        single_image (B,) bool: run those items without temporal context (module docstring).
+        cache / write: stream the T frames after the cached ones (`dreamer4.nn.Transformer`).
+        """
+        B, T = z.shape[:2]
+        if single_image is not None:
+            single_image = single_image.bool()
+            assert single_image.shape == (B,), f"single_image must be (B,) = ({B},), got {tuple(single_image.shape)}"
+            if action is not None and bool(single_image.any()):
+                if action_mask is None:
+                    action_mask = torch.ones(B, T, dtype=torch.bool, device=z.device)
+                action_mask = action_mask & ~single_image[:, None]
+        x = self.embed(z, tau, d, action, action_mask, agent)
+        if single_image is None or not bool(single_image.any()) or T == 1:
+            return self.readout(self.transformer(x, self.layout, cache=cache, write=write))
+        if cache is not None:
+            raise ValueError("single_image items cannot be streamed with a KV cache")
+        S, D = x.shape[2:]
+        h = torch.empty_like(x)
+        seq = ~single_image
+        if bool(seq.any()):
+            h[seq] = self.transformer(x[seq], self.layout)
+        img = x[single_image]  # (B_i, T, S, D) → (B_i·T, 1, S, D): every frame its own sequence
+        h[single_image] = self.transformer(img.reshape(-1, 1, S, D), self.layout).reshape(img.shape)
+        return self.readout(h)
+
+    # ----------------------------------------------------------------------- helpers
+
+    def init_cache(self, batch_size: int) -> KVCache:
+        return self.transformer.init_cache(batch_size)
+
+    def num_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    @property
+    def tokens_per_frame(self) -> int:
+        return self.layout.size

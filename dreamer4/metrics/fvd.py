@@ -1,0 +1,208 @@
+"""Fréchet Video Distance (Unterthiner et al. 2018) with the Kinetics-400 I3D (DESIGN.md §8).
+
+FVD = ‖μ₁ − μ₂‖² + tr Σ₁ + tr Σ₂ − 2 tr (Σ₁^½ Σ₂ Σ₁^½)^½ between Gaussians fitted to the I3D
+logits (400-d, see `i3d.py`) of generated and holdout 16-frame clips.
+
+Notable choices:
+- Statistics are float64; the covariance is the unbiased sample covariance (divide by N − 1), as in
+  TF-GAN's `frechet_classifier_distance_from_activations` used by the original FVD code.
+- The trace term uses the symmetric form tr (Σ₁^½ Σ₂ Σ₁^½)^½ (equal to tr (Σ₁Σ₂)^½), computed by
+  two symmetric eigen-decompositions with eigenvalues below the round-off floor (including tiny
+  negative ones; the matrices are PSD, and singular whenever N ≤ 400) set to 0. Unlike `scipy.linalg.sqrtm` of the
+  non-symmetric Σ₁Σ₂ it never returns complex parts, and it is stable for rank-deficient
+  covariances. The result is returned as computed (it may be ~−1e-10 for identical sets).
+- FVD at small N is biased upward; every `FVDResult` carries both N and the extractor id, and
+  stats with different extractor ids are refused.
+- Holdout statistics are cached on disk (`holdout_stats`) keyed by the dataset checksum, a
+  description of how clips were chunked, and the extractor id; files are written atomically.
+- Precision (fp32 or bf16 autocast) is part of the extractor id: bf16 features are close to, but
+  not the same as, fp32 features (measured in docs/metrics.md).
+
+Shapes: clips `(N, T=16, H, W, 3)` uint8; features `(N, D=400)`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from dreamer4.io import atomic_write_bytes
+from dreamer4.metrics.i3d import I3D_EXTRACTOR_ID, load_i3d, preprocess
+
+CLIP_LEN = 16  # frames per FVD clip (original FVD protocol)
+STATS_FORMAT = 1  # bump when the on-disk stats layout or the statistics definition changes
+
+
+# ----------------------------------------------------------------------------- Fréchet distance
+
+def _psd_eigvals(w: np.ndarray) -> np.ndarray:
+    """Zero eigenvalues below the round-off floor D·eps·λmax of a PSD matrix (negative ones included).
+
+    Rank-deficient covariances (N ≤ D) have a null space whose computed eigenvalues are ±eps-sized
+    noise; √noise ≈ 1e-8·√λmax each would add up to a spurious ~1e-7 relative error in FVD.
+    """
+    floor = w.shape[0] * np.finfo(np.float64).eps * max(float(w.max()), 0.0)
+    return np.where(w > floor, w, 0.0)
+
+
+def _sqrtm_psd(a: np.ndarray) -> np.ndarray:
+    w, v = np.linalg.eigh(a)
+    return (v * np.sqrt(_psd_eigvals(w))) @ v.T
+
+
+def frechet_distance(mu1: np.ndarray, cov1: np.ndarray, mu2: np.ndarray, cov2: np.ndarray) -> float:
+    """Fréchet (2-Wasserstein²) distance between N(mu1, cov1) and N(mu2, cov2), in float64."""
+    mu1, mu2 = np.asarray(mu1, np.float64), np.asarray(mu2, np.float64)
+    cov1, cov2 = np.asarray(cov1, np.float64), np.asarray(cov2, np.float64)
+    D = mu1.shape[0]
+    if mu1.shape != (D,) or mu2.shape != (D,) or cov1.shape != (D, D) or cov2.shape != (D, D):
+        raise ValueError(f"shapes must be (D,), (D, D): got {mu1.shape}, {cov1.shape}, {mu2.shape}, {cov2.shape}")
+    for name, c in (("cov1", cov1), ("cov2", cov2)):
+        if not np.isfinite(c).all() or not np.allclose(c, c.T, rtol=1e-10, atol=1e-12 * max(np.abs(c).max(), 1.0)):
+            raise ValueError(f"{name} must be a finite symmetric matrix")
+    s1 = _sqrtm_psd(cov1)
+    m = s1 @ cov2 @ s1
+    m = 0.5 * (m + m.T)  # symmetrise away round-off before eigvalsh
+    tr_covmean = np.sqrt(_psd_eigvals(np.linalg.eigvalsh(m))).sum()
+    diff = mu1 - mu2
+    return float(diff @ diff + np.trace(cov1) + np.trace(cov2) - 2.0 * tr_covmean)
+
+
+@dataclass(frozen=True)
+class FVDStats:
+    """Gaussian statistics of N clip features: mean (D,), sample covariance (D, D), float64."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+    n: int
+    extractor_id: str
+
+    @classmethod
+    def from_features(cls, features, extractor_id: str) -> "FVDStats":
+        f = np.asarray(features, dtype=np.float64)
+        if f.ndim != 2:
+            raise ValueError(f"features must be (N, D), got shape {f.shape}")
+        if f.shape[0] < 2:
+            raise ValueError(f"need at least 2 feature vectors for a covariance, got {f.shape[0]}")
+        if not np.isfinite(f).all():
+            raise ValueError("features contain NaN or inf")
+        mean = f.mean(axis=0)
+        c = f - mean
+        cov = c.T @ c / (f.shape[0] - 1)
+        return cls(mean=mean, cov=0.5 * (cov + cov.T), n=int(f.shape[0]), extractor_id=extractor_id)
+
+    def to_npz_bytes(self, meta: dict) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, mean=self.mean, cov=self.cov, n=np.int64(self.n),
+                 extractor_id=np.str_(self.extractor_id), meta=np.str_(json.dumps(meta, sort_keys=True)))
+        return buf.getvalue()
+
+    @classmethod
+    def from_npz(cls, path: str | Path) -> tuple["FVDStats", dict]:
+        with np.load(path, allow_pickle=False) as z:
+            stats = cls(mean=z["mean"].astype(np.float64), cov=z["cov"].astype(np.float64), n=int(z["n"]),
+                        extractor_id=str(z["extractor_id"]))
+            return stats, json.loads(str(z["meta"]))
+
+
+@dataclass(frozen=True)
+class FVDResult:
+    fvd: float
+    n_gen: int
+    n_ref: int
+    extractor_id: str
+
+    def to_dict(self) -> dict:
+        return {"fvd": self.fvd, "n_gen": self.n_gen, "n_ref": self.n_ref, "extractor_id": self.extractor_id}
+
+
+def fvd_from_stats(gen: FVDStats, ref: FVDStats) -> FVDResult:
+    if gen.extractor_id != ref.extractor_id:
+        raise ValueError(f"FVD between different extractors: {gen.extractor_id!r} vs {ref.extractor_id!r}")
+    d = frechet_distance(gen.mean, gen.cov, ref.mean, ref.cov)
+    return FVDResult(fvd=d, n_gen=gen.n, n_ref=ref.n, extractor_id=gen.extractor_id)
+
+
+# ----------------------------------------------------------------------------- feature extraction
+
+class Precision(str, Enum):
+    FP32 = "fp32"
+    BF16 = "bf16"  # CPU autocast: convs run in bfloat16 (AMX where present), the rest in fp32
+
+
+_PRECISION_CONTEXT: dict[Precision, Callable[[], contextlib.AbstractContextManager]] = {
+    Precision.FP32: contextlib.nullcontext,
+    Precision.BF16: lambda: torch.autocast("cpu", dtype=torch.bfloat16),
+}
+
+
+class I3DFeatures:
+    """Callable: uint8 clips `(N, 16, H, W, 3)` → float64 I3D logits `(N, 400)`, in batches."""
+
+    def __init__(self, batch_size: int = 4, precision: Precision | str = Precision.FP32):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
+        self.batch_size = batch_size
+        self.precision = Precision(precision)
+        self.model = load_i3d()
+
+    @property
+    def extractor_id(self) -> str:
+        return f"{I3D_EXTRACTOR_ID}:{self.precision.value}"
+
+    def __call__(self, clips) -> np.ndarray:
+        if not isinstance(clips, (np.ndarray, torch.Tensor)) or clips.ndim != 5 or clips.shape[1] != CLIP_LEN:
+            shape = tuple(clips.shape) if hasattr(clips, "shape") else type(clips).__name__
+            raise ValueError(f"clips must be uint8 (N, {CLIP_LEN}, H, W, 3), got {shape}")
+        out = []
+        with torch.inference_mode(), _PRECISION_CONTEXT[self.precision]():
+            for s in range(0, clips.shape[0], self.batch_size):
+                x = preprocess(clips[s : s + self.batch_size])  # validates dtype / shape
+                out.append(self.model(x).float().numpy().astype(np.float64))
+        return np.concatenate(out) if out else np.zeros((0, 400))
+
+    def stats(self, clips) -> FVDStats:
+        return FVDStats.from_features(self(clips), self.extractor_id)
+
+
+def compute_fvd(gen_clips, ref: FVDStats, extractor: I3DFeatures) -> FVDResult:
+    """FVD of generated uint8 clips against reference statistics (e.g. from `holdout_stats`)."""
+    return fvd_from_stats(extractor.stats(gen_clips), ref)
+
+
+# ----------------------------------------------------------------------------- holdout cache
+
+def stats_cache_key(dataset_checksum: str, chunking: dict, extractor_id: str) -> dict:
+    """Everything that determines holdout statistics; its hash names the cache file."""
+    return {"dataset_checksum": dataset_checksum, "chunking": chunking, "extractor_id": extractor_id,
+            "stats_format": STATS_FORMAT}
+
+
+def holdout_stats(cache_dir: str | Path, *, dataset_checksum: str, chunking: dict, extractor: I3DFeatures,
+                  make_clips: Callable[[], np.ndarray]) -> FVDStats:
+    """Holdout FVD statistics, computed once per (dataset, chunking, extractor) and cached on disk.
+
+    `chunking` describes how `make_clips` cuts holdout episodes into clips (e.g. `{"clip_len": 16,
+    "stride": 16, "n_clips": 256, "seed": 0}`); it must be JSON-serialisable. `make_clips` is only
+    called on a cache miss. A cached file whose stored key differs (hash collision, hand edit) is
+    recomputed, never trusted.
+    """
+    key = stats_cache_key(dataset_checksum, chunking, extractor.extractor_id)
+    blob = json.dumps(key, sort_keys=True)
+    path = Path(cache_dir) / f"fvd_stats_{hashlib.sha256(blob.encode()).hexdigest()[:20]}.npz"
+    if path.is_file():
+        stats, meta = FVDStats.from_npz(path)
+        if meta == json.loads(blob):
+            return stats
+    stats = extractor.stats(make_clips())
+    atomic_write_bytes(path, stats.to_npz_bytes(key))
+    return stats

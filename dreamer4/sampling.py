@@ -1,0 +1,267 @@
+"""Interactive autoregressive generation with the dynamics model (paper §3.2 "At inference time").
+
+Frame after frame, at batch B (1 for interactive use):
+
+1. Start from noise z ~ N(0, I) at τ = 0 and take K steps of size d = 1/K:
+   z ← z + d · v̂(z, τ, d), τ ← τ + d; each step is one network pass that attends to the KV
+   cache without writing to it (`write=False`). x-prediction outputs are converted to v̂ by the
+   objective's parameterization.
+2. The finished frame is corrupted to the context signal level τ_ctx with fresh noise,
+   z_ctx = (1 − τ_ctx)·ε + τ_ctx·z, and written to the cache in one more pass (`write=True`).
+   So a frame costs exactly K + 1 passes, each over one frame of tokens.
+3. The next action comes from a callback `policy(frame_latent, t) -> action`, given the frame
+   just made, or from a fixed action sequence; it conditions the next frame (the action stored at
+   step t is the one that led to frame t, `dreamer4.actions`).
+
+Notable choices
+- τ_ctx (`SamplingConfig.context_signal`) defaults to 0.9, i.e. 10% noise: τ = 1 is clean, so the
+  paper's "τ_ctx = 0.1" read literally would be 90% noise; its intent is slight corruption
+  (DESIGN §6). The τ embedding is discrete, so the value is snapped to the K_max grid
+  (0.9 → 58/64 ≈ 0.906 at K_max = 64); `InteractiveSampler.context_signal` holds the value used.
+- Context frames enter at step size d_min (τ_ctx on the K_max grid is on d_min's grid; any coarser
+  d might not contain it). A diffusion-forcing model is always conditioned on d_min
+  (`objectives.step_condition`), whatever K.
+- Generation without context works: the first frame is generated from an empty cache, with its
+  action unlabeled unless `first_action` is given (the model learns that case from single images).
+- At most C − 1 context frames may be given: the window of C frames includes the frame being
+  generated. Longer contexts are an error, not silently cropped.
+- Noise is drawn from one generator in a fixed order (per context frame: corruption noise; per
+  generated frame: initial noise, then corruption noise), so `generate_uncached` — which
+  recomputes the whole sequence in every pass, without a cache — sees the same noise and must
+  give the same frames (tested at fp32, rtol 1e-4).
+
+Shapes: B batch, T frames, N_b × D_b the tokenizer bottleneck (frames are (B, 1, N_b, D_b)).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import torch
+from torch import Tensor
+
+from dreamer4.actions import step_action
+from dreamer4.config import ObjectiveConfig, SamplingConfig
+from dreamer4.dynamics import DynamicsModel
+from dreamer4.objectives import PARAMETERIZATIONS, check_steps, corrupt, step_condition
+
+Policy = Callable[[Tensor, int], Any]  # (frame latent (B, N_b, D_b), t) -> action for frame t + 1
+Decoder = Callable[[Tensor], Tensor]  # frame latent (B, 1, N_b, D_b) -> pixels
+
+
+def snap_signal(tau: float, k_max: int) -> float:
+    """Nearest signal level on the K_max grid of the discrete τ embedding."""
+    if not 0.0 <= tau <= 1.0:
+        raise ValueError(f"context signal level τ_ctx={tau} must lie in [0, 1] (1 = clean)")
+    return round(tau * k_max) / k_max
+
+
+def _cat_actions(actions: list, space) -> Any:
+    """Per-step actions in (B, 1, ...) layout → one (B, T, ...) value (None where unlabeled)."""
+    if all(a is None for a in actions):
+        return None, None
+    ref = next(a for a in actions if a is not None)
+    B = (ref if torch.is_tensor(ref) else next(iter(ref.values()))).shape[0]
+    like = ref if torch.is_tensor(ref) else next(iter(ref.values()))
+    mask = torch.tensor([[a is not None for a in actions]] * B, device=like.device)
+
+    def fill(a, like):
+        return torch.zeros_like(like) if a is None else a
+
+    if torch.is_tensor(ref):
+        return torch.cat([fill(a, ref) for a in actions], dim=1), mask
+    return {k: torch.cat([fill(None if a is None else a[k], ref[k]) for a in actions], dim=1)
+            for k in ref}, mask
+
+
+class InteractiveSampler:
+    """Stream frames from a `DynamicsModel` with its KV cache (see the module docstring)."""
+
+    def __init__(self, model: DynamicsModel, objective: ObjectiveConfig, sampling: SamplingConfig,
+                 decode: Decoder | None = None, steps: int | None = None, context_signal: float | None = None):
+        self.model, self.objective, self.decode = model, objective, decode
+        self.steps = sampling.steps if steps is None else steps
+        check_steps(self.steps, objective.k_max)
+        if model.k_max != objective.k_max:
+            raise ValueError(f"model was built for K_max={model.k_max}, objective says {objective.k_max}")
+        self.context_signal = snap_signal(sampling.context_signal if context_signal is None else context_signal,
+                                          objective.k_max)
+        self.par = PARAMETERIZATIONS[objective.prediction]
+        self.d = 1.0 / self.steps
+        self.d_cond = step_condition(objective, self.d)
+        self.d_min = 1.0 / objective.k_max
+        self.cache = None
+        self.frames = 0  # frames in the stream so far (context + generated)
+
+    @property
+    def max_context(self) -> int:
+        return self.model.context - 1
+
+    def _noise(self, B: int, generator, device) -> Tensor:
+        return torch.randn(B, 1, self.model.latent_tokens, self.model.latent_dim, generator=generator,
+                           device=device)
+
+    def _levels(self, B: int, value: float, device) -> Tensor:
+        return torch.full((B, 1), value, device=device)
+
+    def _check_context(self, context: Tensor | None) -> int:
+        if context is None:
+            return 0
+        if context.ndim != 4:
+            raise ValueError(f"context must be (B, T, N_b, D_b) latents, got {tuple(context.shape)}")
+        if context.shape[1] > self.max_context:
+            raise ValueError(f"context of {context.shape[1]} frames is longer than the model can attend to: "
+                             f"at most C − 1 = {self.max_context} past frames fit in its context C = "
+                             f"{self.model.context} (the window includes the frame being generated)")
+        return context.shape[1]
+
+    # ----------------------------------------------------------------------- streaming
+
+    @torch.inference_mode()
+    def reset(self, batch_size: int = 1, context: Tensor | None = None, context_action=None,
+              context_mask: Tensor | None = None, generator: torch.Generator | None = None,
+              device: torch.device | str | None = None) -> None:
+        """Start a stream: empty cache, then (optionally) prefill `context` (B, Tc, N_b, D_b) clean
+        latents with their actions in one write pass (after corrupting them to τ_ctx)."""
+        device = device or next(self.model.parameters()).device
+        self.cache = self.model.init_cache(batch_size)
+        self.frames = 0
+        Tc = self._check_context(context)
+        if Tc:
+            B = context.shape[0]
+            if B != batch_size:
+                raise ValueError(f"context batch {B} != batch_size {batch_size}")
+            noise = torch.cat([self._noise(B, generator, device) for _ in range(Tc)], dim=1)
+            z_ctx = corrupt(context.to(device), noise, torch.full((B, Tc), self.context_signal, device=device))
+            self.model(z_ctx, torch.full((B, Tc), self.context_signal, device=device),
+                       torch.full((B, Tc), self.d_min, device=device), context_action, context_mask,
+                       cache=self.cache, write=True)
+            self.frames = Tc
+
+    @torch.inference_mode()
+    def step(self, action=None, generator: torch.Generator | None = None) -> Tensor:
+        """Generate the next frame conditioned on `action` (an int, a (B,)-leading tensor or a dict per
+        component, as a policy returns it; None = unlabeled); returns its clean latent
+        (B, 1, N_b, D_b). Exactly K read-only passes + 1 write pass."""
+        if self.cache is None:
+            raise RuntimeError("call reset() before step()")
+        B = self.cache.batch_size
+        device = next(self.model.parameters()).device
+        action = step_action(self.model.space, action, B, device)
+        mask = None if action is None else torch.ones(B, 1, dtype=torch.bool, device=device)
+        z = self._noise(B, generator, device)
+        d_cond = self._levels(B, self.d_cond, device)
+        for i in range(self.steps):
+            tau = self._levels(B, i * self.d, device)
+            out = self.model(z, tau, d_cond, action, mask, cache=self.cache).pred
+            z = z + self.d * self.par.to_v(out, z, tau)
+        ctx_tau = self._levels(B, self.context_signal, device)
+        z_ctx = corrupt(z, self._noise(B, generator, device), ctx_tau)
+        self.model(z_ctx, ctx_tau, self._levels(B, self.d_min, device), action, mask, cache=self.cache, write=True)
+        self.frames += 1
+        return z
+
+    # ----------------------------------------------------------------------- rollouts
+
+    def generate(self, frames: int, batch_size: int = 1, context: Tensor | None = None, context_action=None,
+                 context_mask: Tensor | None = None, policy: Policy | None = None, actions=None,
+                 first_action=None, generator: torch.Generator | None = None, decode: bool = False) -> dict:
+        """Generate `frames` frames after `context` (None: from nothing; the start frame is generated).
+
+        Actions for the generated frames: `actions` (B, frames, …) given up front, or `policy`
+        called after each frame, `policy(latent (B, N_b, D_b), t) -> action for frame t + 1`
+        (ints, tensors (B,)/(B, n) or dicts per component; None = unlabeled). The first generated
+        frame's action is `actions[:, 0]` or `first_action` (None = unlabeled).
+        Returns {"z": (B, frames, N_b, D_b), "action": per-frame actions, "pixels": decoded frames
+        (B, frames, …) when `decode` and the sampler has a decoder}.
+        """
+        if policy is not None and actions is not None:
+            raise ValueError("give either a policy or a fixed action sequence, not both")
+        if decode and self.decode is None:
+            raise ValueError("decode=True but the sampler has no decoder callback")
+        if context is not None:
+            batch_size = context.shape[0]
+        space = self.model.space
+        device = next(self.model.parameters()).device
+        self.reset(batch_size, context, context_action, context_mask, generator, device)
+        action = self._fixed(actions, 0) if actions is not None else first_action
+        out_z, out_a, pixels = [], [], []
+        for t in range(frames):
+            z = self.step(action, generator)
+            out_z.append(z)
+            out_a.append(action)
+            if decode:
+                pixels.append(self.decode(z))
+            if t + 1 < frames:
+                if actions is not None:
+                    action = self._fixed(actions, t + 1)
+                elif policy is not None:
+                    action = policy(z[:, 0], t)
+                else:
+                    action = None
+        result = {"z": torch.cat(out_z, dim=1), "action": out_a}
+        if decode:
+            result["pixels"] = torch.cat(pixels, dim=1)
+        return result
+
+    @staticmethod
+    def _fixed(actions, t: int):
+        """Step t of a (B, T, …) action value (tensor or dict per component)."""
+        if isinstance(actions, dict):
+            return {k: v[:, t] for k, v in actions.items()}
+        return actions[:, t]
+
+    @torch.inference_mode()
+    def generate_uncached(self, frames: int, batch_size: int = 1, context: Tensor | None = None,
+                          context_action=None, context_mask: Tensor | None = None, policy: Policy | None = None,
+                          actions=None, first_action=None, generator: torch.Generator | None = None) -> dict:
+        """Reference for `generate`: every pass recomputes the whole sequence (all earlier frames as
+        corrupted context plus the current frame) without a KV cache; same noise, same results."""
+        if policy is not None and actions is not None:
+            raise ValueError("give either a policy or a fixed action sequence, not both")
+        model, space = self.model, self.model.space
+        device = next(model.parameters()).device
+        Tc = self._check_context(context)
+        if context is not None:
+            batch_size = context.shape[0]
+        B = batch_size
+        seq, taus, ds, acts = [], [], [], []
+        if Tc:
+            noise = torch.cat([self._noise(B, generator, device) for _ in range(Tc)], dim=1)
+            seq.append(corrupt(context.to(device), noise, torch.full((B, Tc), self.context_signal, device=device)))
+            taus.append(torch.full((B, Tc), self.context_signal, device=device))
+            ds.append(torch.full((B, Tc), self.d_min, device=device))
+            if context_action is None:
+                acts += [None] * Tc
+            else:
+                acts += [step_action(space, self._fixed(context_action, t), B, device) for t in range(Tc)]
+                if context_mask is not None:
+                    acts = [a if bool(context_mask[:, t].all()) else None for t, a in enumerate(acts)]
+        raw = self._fixed(actions, 0) if actions is not None else first_action
+        action = step_action(space, raw, B, device)
+        out_z = []
+        for t in range(frames):
+            z = self._noise(B, generator, device)
+            step_acts = acts + [action]
+            a_all, m_all = _cat_actions(step_acts, space)
+            for i in range(self.steps):
+                tau = self._levels(B, i * self.d, device)
+                z_all = torch.cat(seq + [z], dim=1)
+                tau_all = torch.cat(taus + [tau], dim=1)
+                d_all = torch.cat(ds + [self._levels(B, self.d_cond, device)], dim=1)
+                out = model(z_all, tau_all, d_all, a_all, m_all).pred[:, -1:]
+                z = z + self.d * self.par.to_v(out, z, tau)
+            out_z.append(z)
+            seq.append(corrupt(z, self._noise(B, generator, device), self._levels(B, self.context_signal, device)))
+            taus.append(self._levels(B, self.context_signal, device))
+            ds.append(self._levels(B, self.d_min, device))
+            acts.append(action)
+            if t + 1 < frames:
+                if actions is not None:
+                    raw = self._fixed(actions, t + 1)
+                elif policy is not None:
+                    raw = policy(z[:, 0], t)
+                else:
+                    raw = None
+                action = step_action(space, raw, B, device)
+        return {"z": torch.cat(out_z, dim=1)}

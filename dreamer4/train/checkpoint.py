@@ -1,0 +1,120 @@
+"""Atomic, resumable training checkpoints that load with `torch.load(..., weights_only=True)`.
+
+A checkpoint is one file holding everything a run needs to continue *bit for bit*: the model,
+the optimizer, the schedule position (step and wall time spent), the loss normalisers (inside
+the model's or a module's state_dict), the data loader's position, and the RNG states of torch,
+numpy and Python. Resuming from it and training on reproduces the uninterrupted run's losses
+exactly (same machine, same thread count; tested in `tests/test_train_tokenizer.py`).
+
+Why only tensors and primitive containers: `weights_only=True` refuses arbitrary pickles, so a
+checkpoint from an untrusted run cannot execute code. numpy's and Python's RNG states are
+therefore converted to tensors / nested tuples of ints here and back on load.
+
+Files are written with `dreamer4.io.atomic_torch_save` (temp file + fsync + rename): a run killed
+mid-write leaves the previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dreamer4.io import atomic_torch_save
+
+FORMAT_VERSION = 1
+
+
+# --------------------------------------------------------------------------- RNG states
+
+
+def rng_state() -> dict:
+    """The global RNG states of torch (CPU and CUDA), numpy and Python as safe-to-load values."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, py_state, py_gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "gauss": float(gauss),
+        },
+        "python": {"version": version, "state": list(py_state), "gauss": py_gauss},
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    """Inverse of `rng_state`."""
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# --------------------------------------------------------------------------- save / load
+
+
+def save_checkpoint(
+    path: str | Path,
+    *,
+    step: int,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    schedule: dict | None = None,
+    loader: dict | None = None,
+    extra: dict | None = None,
+) -> Path:
+    """Atomically write a checkpoint. `schedule`, `loader` and `extra` must be tensors/primitives."""
+    obj: dict[str, Any] = {
+        "format": FORMAT_VERSION,
+        "step": int(step),
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "schedule": schedule or {},
+        "loader": loader or {},
+        "rng": rng_state(),
+        "extra": extra or {},
+    }
+    return atomic_torch_save(path, obj)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Load a checkpoint written by `save_checkpoint` (safe: `weights_only=True`)."""
+    obj = torch.load(Path(path), map_location=map_location, weights_only=True)
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT_VERSION:
+        raise ValueError(f"{path}: not a dreamer4 checkpoint of format {FORMAT_VERSION}")
+    return obj
+
+
+def restore(
+    ckpt: dict,
+    *,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    rng: bool = True,
+) -> int:
+    """Load model/optimizer (and the global RNG states) from `ckpt`; return its step."""
+    model.load_state_dict(ckpt["model"])
+    if optimizer is not None and ckpt.get("optimizer") is not None:
+        optimizer.load_state_dict(ckpt["optimizer"])
+    if rng:
+        set_rng_state(ckpt["rng"])
+    return int(ckpt["step"])
+
+
+def load_model_weights(path: str | Path, model: torch.nn.Module, map_location: str = "cpu") -> dict:
+    """Load only the model weights of a checkpoint (e.g. a trained tokenizer for `encode`)."""
+    ckpt = load_checkpoint(path, map_location)
+    model.load_state_dict(ckpt["model"])
+    return ckpt

@@ -1,0 +1,232 @@
+"""Dynamics model: token layout, action encoding, agent isolation, single images, sizes."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from dreamer4.actions import ACTION_SPACES, ActionEncoder, get_action_space, step_action
+from dreamer4.config import ConfigError, DynamicsConfig, TransformerConfig, load_config
+from dreamer4.dynamics import DynamicsModel
+
+NB, DB = 8, 8
+TINY = TransformerConfig(width=32, depth=2, heads=2, kv_heads=1, temporal_every=2, temporal_mode="time",
+                         context=4, softcap=None)
+
+
+def tiny(**kw):
+    torch.manual_seed(0)
+    args = dict(latent_tokens=NB, latent_dim=DB, k_max=64, spatial_tokens=4, registers=2, transformer=TINY)
+    args.update(kw)
+    model = DynamicsModel(**args).eval()
+    with torch.no_grad():  # the zero-initialised head would hide every dependence
+        model.spatial_out.weight.normal_(0, 0.2)
+    return model
+
+
+def inputs(B=3, T=5, seed=0, space="crafter"):
+    g = torch.Generator().manual_seed(seed)
+    z = torch.rand(B, T, NB, DB, generator=g) * 2 - 1
+    tau = torch.randint(0, 64, (B, T), generator=g) / 64
+    d = 1 / 2 ** torch.randint(0, 7, (B, T), generator=g).float()
+    if space == "crafter":
+        a = torch.randint(0, 17, (B, T), generator=g)
+    else:
+        a = {"keys": torch.randint(0, 2, (B, T, 23), generator=g), "mouse": torch.randint(0, 121, (B, T), generator=g)}
+    return z, tau, d, a, torch.ones(B, T, dtype=torch.bool)
+
+
+def test_config_action_spaces_match_the_registry():
+    import typing
+    hint = typing.get_type_hints(DynamicsConfig)["action_space"]
+    assert set(typing.get_args(hint)) == set(ACTION_SPACES)
+
+
+@pytest.mark.parametrize("space", ["crafter", "keyboard_mouse"])
+def test_forward_shapes_for_both_action_spaces(space):
+    model = tiny(action_space=space, action_tokens=2)
+    z, tau, d, a, m = inputs(space=space)
+    out = model(z, tau, d, a, m)
+    assert out.pred.shape == z.shape and out.agent is None
+    assert model.layout.names == ("action", "shortcut", "register", "spatial")
+    assert model.tokens_per_frame == 2 + 1 + 2 + 4
+
+
+def test_keyboard_mouse_space_is_the_papers():
+    space = get_action_space("keyboard_mouse")
+    kinds = {c.name: (c.kind, c.size) for c in space.components}
+    assert kinds == {"keys": ("binary", 23), "mouse": ("categorical", 121)}
+    assert [(c.kind, c.size) for c in get_action_space("crafter").components] == [("categorical", 17)]
+
+
+def test_action_encoder_math():
+    torch.manual_seed(0)
+    space = get_action_space("keyboard_mouse")
+    enc = ActionEncoder(space, tokens=2, width=8)
+    keys = torch.randint(0, 2, (2, 3, 23))
+    mouse = torch.randint(0, 121, (2, 3))
+    mask = torch.tensor([[True, False, True], [False, True, True]])
+    out = enc({"keys": keys, "mouse": mouse}, mask, (2, 3))
+    assert out.shape == (2, 3, 2, 8)
+    learned = enc.learned
+    for b in range(2):
+        for t in range(3):
+            if not mask[b, t]:
+                expected = learned  # unlabeled: only the learned embedding
+            else:
+                rows = 2 * torch.arange(23) + keys[b, t]
+                e = enc.encoder("keys").weight[rows].sum(0) + enc.encoder("mouse").weight[mouse[b, t]]
+                expected = learned + e.view(2, 8)
+            torch.testing.assert_close(out[b, t], expected)
+    # continuous components are linearly projected
+    cont = ActionEncoder(get_action_space("continuous7"), tokens=1, width=8)
+    x = torch.randn(2, 3, 7)
+    lin = cont.encoder("delta")
+    torch.testing.assert_close(cont(x, None, (2, 3)), cont.learned + (x @ lin.weight.T + lin.bias)[..., None, :])
+    # None = every step unlabeled
+    torch.testing.assert_close(cont(None, None, (2, 3)), cont.learned.expand(2, 3, 1, 8))
+
+
+def test_unlabeled_steps_ignore_their_values():
+    model = tiny()
+    z, tau, d, a, m = inputs()
+    m[:, 2] = False
+    b = a.clone()
+    b[:, 2] = 99  # garbage at unlabeled steps is neither validated nor used
+    torch.testing.assert_close(model(z, tau, d, a, m).pred, model(z, tau, d, b, m).pred)
+    torch.testing.assert_close(model(z, tau, d, None).pred, model(z, tau, d, a, torch.zeros_like(m)).pred)
+
+
+def test_actions_outside_the_space_are_errors_naming_the_value():
+    model = tiny()
+    z, tau, d, a, m = inputs()
+    a[1, 3] = 17
+    with pytest.raises(ValueError, match=r"action value 17 outside action space 'crafter'.*\[0, 16\]"):
+        model(z, tau, d, a, m)
+    km = tiny(action_space="keyboard_mouse")
+    z, tau, d, a, m = inputs(space="keyboard_mouse")
+    a["keys"][0, 0, 5] = 2
+    with pytest.raises(ValueError, match=r"action value 2 .*'keys' \(binary\)"):
+        km(z, tau, d, a, m)
+    a["keys"][0, 0, 5] = 1
+    a["mouse"][0, 0] = -1
+    with pytest.raises(ValueError, match=r"action value -1 .*'mouse'"):
+        km(z, tau, d, a, m)
+    with pytest.raises(ValueError, match="components"):
+        km(z, tau, d, {"mouse": a["mouse"]}, m)
+    with pytest.raises(ValueError, match="pass a dict"):
+        km(z, tau, d, a["mouse"], m)
+    with pytest.raises(ValueError, match="integer or bool"):
+        model(z, tau, d, a["mouse"].float() * 0, m)
+
+
+def test_step_action_layouts():
+    crafter = get_action_space("crafter")
+    assert step_action(crafter, 3, 2).tolist() == [[3], [3]]
+    assert step_action(crafter, torch.tensor([1, 2]), 2).shape == (2, 1)
+    assert step_action(crafter, None, 2) is None
+    km = get_action_space("keyboard_mouse")
+    out = step_action(km, {"keys": torch.zeros(23, dtype=torch.long), "mouse": 5}, 2)
+    assert out["keys"].shape == (2, 1, 23) and out["mouse"].tolist() == [[5], [5]]
+
+
+def test_causal_in_time():
+    model = tiny()
+    z, tau, d, a, m = inputs()
+    ref = model(z, tau, d, a, m).pred
+    z2, a2 = z.clone(), a.clone()
+    z2[:, 3:] += 1.0
+    a2[:, 3:] = (a2[:, 3:] + 1) % 17
+    out = model(z2, tau, d, a2, m).pred
+    torch.testing.assert_close(out[:, :3], ref[:, :3])
+    assert not torch.allclose(out[:, 3:], ref[:, 3:])
+
+
+def test_conditioning_on_tau_d_and_actions():
+    model = tiny()
+    z, tau, d, a, m = inputs()
+    ref = model(z, tau, d, a, m).pred
+    assert not torch.allclose(model(z, (tau + 1 / 64).clamp(max=1), d, a, m).pred, ref)
+    assert not torch.allclose(model(z, tau, torch.where(d < 1, d * 2, d / 2), a, m).pred, ref)
+    assert not torch.allclose(model(z, tau, d, (a + 1) % 17, m).pred, ref)
+
+
+def test_agent_tokens_are_isolated():
+    model = tiny(agent_tokens=2)
+    assert model.layout.names[-1] == "agent"
+    z, tau, d, a, m = inputs()
+    g = torch.Generator().manual_seed(5)
+    agent1 = torch.randn(3, 5, 2, 32, generator=g)
+    agent2 = torch.randn(3, 5, 2, 32, generator=g)
+    out1, out2 = model(z, tau, d, a, m, agent=agent1), model(z, tau, d, a, m, agent=agent2)
+    torch.testing.assert_close(out1.pred, out2.pred)  # nothing attends to the agent tokens
+    assert out1.agent.shape == (3, 5, 2, 32)
+    assert not torch.allclose(out1.agent, out2.agent)
+    z2 = z.clone()
+    z2[:, 0] += 1.0
+    assert not torch.allclose(model(z2, tau, d, a, m, agent=agent1).agent[:, 1:], out1.agent[:, 1:])
+    with pytest.raises(ValueError, match="no agent slot"):
+        tiny()(z, tau, d, a, m, agent=agent1)
+
+
+def test_single_images_have_no_temporal_context():
+    model = tiny()
+    z, tau, d, a, m = inputs(B=3, T=4)
+    single = torch.tensor([False, True, False])
+    out = model(z, tau, d, a, m, single_image=single).pred
+    # A single-image item's frames are independent one-frame sequences without action labels.
+    for t in range(4):
+        alone = model(z[1:2, t:t + 1], tau[1:2, t:t + 1], d[1:2, t:t + 1], None).pred
+        torch.testing.assert_close(out[1, t], alone[0, 0], rtol=1e-5, atol=1e-6)
+    z2 = z.clone()
+    z2[1, 0] += 1.0
+    out2 = model(z2, tau, d, a, m, single_image=single).pred
+    torch.testing.assert_close(out2[1, 1:], out[1, 1:], rtol=1e-5, atol=1e-6)
+    # Sequence items are untouched by the split.
+    seq = model(z[[0, 2]], tau[[0, 2]], d[[0, 2]], a[[0, 2]], m[[0, 2]]).pred
+    torch.testing.assert_close(out[[0, 2]], seq, rtol=1e-5, atol=1e-6)
+    # Gradients flow through both halves.
+    model.train()
+    model(z, tau, d, a, m, single_image=single).pred.square().mean().backward()
+    assert model.spatial_in.weight.grad.abs().sum() > 0
+
+
+def test_tau_and_d_off_the_grid_are_errors():
+    model = tiny()
+    z, tau, d, a, m = inputs()
+    with pytest.raises(ValueError, match=r"τ=0.3 is not on the K_max=64 grid"):
+        model(z, torch.full_like(tau, 0.3), d, a, m)
+    with pytest.raises(ValueError, match=r"d=0.3 is not 1/k"):
+        model(z, tau, torch.full_like(d, 0.3), a, m)
+    with pytest.raises(ValueError, match=r"d=0.0078125"):  # 1/128 is finer than d_min = 1/64
+        model(z, tau, torch.full_like(d, 1 / 128), a, m)
+
+
+def test_spatial_reshape_is_checked():
+    with pytest.raises(ConfigError, match=r"spatial_tokens=5 must divide .* 8·8 = 64"):
+        tiny(spatial_tokens=5)
+    with pytest.raises(ConfigError, match=r"4·8 = 32 must equal .* 64"):
+        tiny(spatial_tokens=4, channels=8)
+    model = tiny(spatial_tokens=16)
+    assert model.channels == 4
+    z, tau, d, a, m = inputs()
+    with pytest.raises(ValueError, match="N_b=8"):
+        model(z[:, :, :4], tau, d, a, m)
+
+
+@pytest.mark.parametrize("profile", ["smoke", "small", "gpu"])
+def test_profiles_build(profile):
+    cfg = load_config(profile)
+    model = DynamicsModel.from_config(cfg)
+    assert model.spatial_tokens * model.channels == cfg.tokenizer.num_latents * cfg.tokenizer.bottleneck_dim
+
+
+def test_paper_profile_on_meta_has_the_papers_size():
+    cfg = load_config("paper")
+    with torch.device("meta"):
+        model = DynamicsModel.from_config(cfg)
+    n = model.num_params()
+    assert 1.5e9 < n < 1.7e9, f"{n / 1e9:.3f}B parameters, the paper's dynamics has 1.6B"
+    assert (model.spatial_tokens, model.channels, model.context) == (256, 32, 192)
+    assert (cfg.loader.seq_len, cfg.loader.long_seq_len) == (64, 256)
+    assert cfg.dynamics.action_space == "keyboard_mouse"

@@ -1,0 +1,314 @@
+"""SequenceLoader: layout, content, determinism, and measured statistics vs the config.
+
+Statistics are checked within 4.5 binomial standard errors (a false alarm about 1 in 10^5)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from dreamer4.config import ConfigError, LoaderConfig
+from dreamer4.data.episodes import DatasetError, Episode, write_dataset
+from dreamer4.data.loader import SequenceLoader, labeled_prefix, stochastic_round
+
+NAMES = ("collect_wood", "place_table", "collect_stone", "eat_cow")
+N_EPISODES = 24
+
+
+def fake_episode(i: int, length: int, domain: str, events_at=()) -> Episode:
+    """Pixel (0, 0) encodes (episode, frame) so tests can check what a batch holds."""
+    n = length + 1
+    image = np.zeros((n, 8, 8, 3), np.uint8)
+    image[:, 0, 0, 0] = i
+    image[:, 0, 0, 1] = np.arange(n) % 256
+    image[:, 0, 0, 2] = np.arange(n) // 256
+    events = np.zeros((n, len(NAMES)), bool)
+    for t, name in events_at:
+        events[t, NAMES.index(name)] = True
+    action = (np.arange(n) * 7 + i) % 17
+    action[0] = 0
+    return Episode(image=image, action=action, reward=events.sum(1).astype(np.float32),
+                   done=np.arange(n) == length, discount=np.ones(n, np.float32), events=events,
+                   achievements=np.cumsum(events, 0).astype(np.int32), inventory=np.zeros((n, 0), np.int32),
+                   event_names=NAMES, inventory_names=(), domain=domain, seed=i)
+
+
+def episode_spec(i):
+    length = 20 + (i * 7) % 30
+    events = []
+    if i % 3 == 0:
+        events.append((5 + i % 7, "collect_wood"))
+    if i % 4 == 1:
+        events.append((length - 1, "place_table"))  # near the end
+    if i == 7:
+        events.append((1, "eat_cow"))  # the first transition
+    return length, events
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("loader") / "ds"
+    eps, splits = [], []
+    for i in range(N_EPISODES):
+        length, events = episode_spec(i)
+        # Dataset order is (index per domain, domain): alternate domains so the order is i.
+        eps.append(fake_episode(i, length, "overworld" if i % 2 == 0 else "nether", events))
+        splits.append("holdout" if i % 6 == 5 else "train")
+    return write_dataset(root, eps, splits, identity={"synthetic": True})
+
+
+def cfg(**kw):
+    base = dict(batch_size=8, seq_len=6, long_seq_len=12, long_every=0, single_image_frac=0.0,
+                relevant_frac=0.0, seed=0)
+    base.update(kw)
+    return LoaderConfig(**base)
+
+
+def within(p_hat, p, n, z=4.5):
+    se = np.sqrt(max(p * (1 - p), 1e-12) / n)
+    assert abs(p_hat - p) <= z * se + 1e-9, f"measured {p_hat:.4f}, configured {p:.4f} (n={n}, se={se:.4f})"
+
+
+def ep_id(batch):
+    return batch["image"][:, :, 0, 0, 0].long()
+
+
+# --------------------------------------------------------------------------- layout
+
+
+def test_keys_shapes_dtypes(ds):
+    loader = SequenceLoader(ds, cfg(relevant_frac=0.5, single_image_frac=0.5))
+    b = loader.batch(0)
+    B, T, E = 8, 6, len(NAMES)
+    expect = {
+        "image": ((B, T, 8, 8, 3), torch.uint8), "action": ((B, T), torch.int64),
+        "action_mask": ((B, T), torch.bool), "reward": ((B, T), torch.float32),
+        "done": ((B, T), torch.bool), "events": ((B, T, E), torch.bool), "task": ((B,), torch.int64),
+        "task_reward": ((B, T), torch.float32), "relevant": ((B,), torch.bool),
+        "single_image": ((B,), torch.bool), "episode": ((B,), torch.int64), "start": ((B,), torch.int64),
+    }
+    assert set(b) == set(expect)
+    for k, (shape, dtype) in expect.items():
+        assert tuple(b[k].shape) == shape and b[k].dtype == dtype, k
+
+
+def test_windows_hold_the_right_frames(ds):
+    loader = SequenceLoader(ds, cfg(relevant_frac=0.5, single_image_frac=0.3, long_every=3))
+    train = ds.select("train")
+    for i in range(60):
+        b = loader.batch(i)
+        T = b["image"].shape[1]
+        for j in range(8):
+            info = loader.episodes[int(b["episode"][j])]
+            assert info.split == "train" and info == train[int(b["episode"][j])]
+            start = int(b["start"][j])
+            assert 0 <= start and start + T <= info.frames, "window crosses the episode end"
+            assert (ep_id(b)[j] == info.seed).all()  # fake episode i has seed i
+            frames = b["image"][j, :, 0, 0, 1].long() + 256 * b["image"][j, :, 0, 0, 2].long()
+            assert frames.tolist() == list(range(start, start + T))
+            ep = ds.read(info)
+            np.testing.assert_array_equal(b["events"][j].numpy(), ep.events[start:start + T])
+            np.testing.assert_array_equal(b["reward"][j].numpy(), ep.reward[start:start + T])
+            np.testing.assert_array_equal(b["done"][j].numpy(), ep.done[start:start + T])
+            labeled = b["action_mask"][j].numpy()
+            np.testing.assert_array_equal(b["action"][j].numpy()[labeled], ep.action[start:start + T][labeled])
+
+
+def test_reset_frame_action_is_masked(ds):
+    loader = SequenceLoader(ds, cfg(batch_size=64))
+    seen = 0
+    for i in range(20):
+        b = loader.batch(i)
+        first = b["start"] == 0
+        seen += int(first.sum())
+        assert not b["action_mask"][first, 0].any()
+        assert b["action_mask"][:, 1:].all()  # all labels kept by default
+    assert seen > 0
+
+
+def test_holdout_split_and_domains(ds):
+    loader = SequenceLoader(ds, cfg(), split="holdout")
+    assert [e.seed for e in loader.episodes] == [5, 11, 17, 23]
+    ids = torch.cat([ep_id(loader.batch(i))[:, 0] for i in range(30)])
+    assert set(ids.tolist()) <= {5, 11, 17, 23}
+    nether = SequenceLoader(ds, cfg(), split="train", domains=["nether"])
+    assert {e.domain for e in nether.episodes} == {"nether"}
+    with pytest.raises(DatasetError, match="no 'holdout' episodes in domains"):
+        SequenceLoader(ds, cfg(), split="holdout", domains=["overworld"])  # 5, 11, ... are odd
+
+
+# --------------------------------------------------------------------------- determinism
+
+
+def test_deterministic_and_random_access(ds):
+    a = SequenceLoader(ds, cfg(relevant_frac=0.5, single_image_frac=0.3, long_every=2))
+    b = SequenceLoader(ds, cfg(relevant_frac=0.5, single_image_frac=0.3, long_every=2))
+    stream = list(a.iterate(0, 6))
+    for i, batch in enumerate(stream):
+        other = b.batch(i)
+        for k in batch:
+            assert torch.equal(batch[k], other[k]), (i, k)
+    resumed = next(b.iterate(4))
+    assert all(torch.equal(resumed[k], stream[4][k]) for k in resumed)
+    c = SequenceLoader(ds, cfg(relevant_frac=0.5, single_image_frac=0.3, long_every=2, seed=1))
+    r1 = SequenceLoader(ds, cfg(relevant_frac=0.5, single_image_frac=0.3, long_every=2), rank=1)
+    assert not torch.equal(c.batch(0)["start"], stream[0]["start"])
+    assert not torch.equal(r1.batch(0)["start"], stream[0]["start"])
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def test_uniform_windows(ds):
+    """Each episode is drawn in proportion to its number of valid windows."""
+    loader = SequenceLoader(ds, cfg(batch_size=256))
+    counts = np.zeros(len(loader.episodes))
+    for i in range(40):
+        np.add.at(counts, loader.batch(i)["episode"].numpy(), 1)
+    n = counts.sum()
+    windows = np.array([e.frames - 6 + 1 for e in loader.episodes], float)
+    for c, w in zip(counts, windows / windows.sum()):
+        within(c / n, w, n)
+
+
+def test_relevant_mixture(ds):
+    loader = SequenceLoader(ds, cfg(batch_size=10, relevant_frac=0.35))
+    n_rel, n_items = 0, 0
+    for i in range(400):
+        b = loader.batch(i)
+        rel = b["relevant"]
+        k = int(rel.sum())
+        assert k in (3, 4), "stochastic rounding keeps counts at floor/ceil of B·frac"
+        assert rel[:k].all() and not rel[k:].any(), "relevant items come first"
+        n_rel, n_items = n_rel + k, n_items + 10
+        # A relevant item's window contains its task's event at a position ≥ 1 (with the frame before).
+        hit = b["task_reward"][rel][:, 1:].sum(1)
+        assert (hit >= 1).all()
+        for j in np.flatnonzero(rel.numpy()):
+            col = NAMES.index(loader.tasks[int(b["task"][j])])
+            assert b["events"][j, 1:, col].any()
+    within(n_rel / n_items, 0.35, n_items)
+
+
+def test_relevant_task_subset_and_first_transition(ds):
+    loader = SequenceLoader(ds, cfg(batch_size=32, relevant_frac=1.0, tasks=["eat_cow"]))
+    assert loader.tasks == ("eat_cow",)
+    for i in range(10):
+        b = loader.batch(i)
+        assert (ep_id(b)[:, 0] == 7).all()  # only episode 7 has eat_cow, at frame 1
+        assert (b["start"] == 0).all()  # the only window holding frames 0 and 1
+        assert (b["task"] == 0).all() and (b["task_reward"][:, 1] == 1).all()
+
+
+def test_relevant_occurrences_uniform(ds):
+    """Relevant items are uniform over event occurrences: count per task ∝ its occurrences."""
+    loader = SequenceLoader(ds, cfg(batch_size=128, relevant_frac=1.0))
+    counts = np.zeros(len(NAMES))
+    for i in range(30):
+        np.add.at(counts, loader.batch(i)["task"].numpy(), 1)
+    occ = np.zeros(len(NAMES))
+    for e in loader.episodes:
+        for t, name in episode_spec(e.seed)[1]:
+            occ[NAMES.index(name)] += 1  # every occurrence here has a valid T=6 window
+    n = counts.sum()
+    for c, p in zip(counts, occ / occ.sum()):
+        within(c / n, p, n)
+
+
+def test_single_image_share(ds):
+    loader = SequenceLoader(ds, cfg(batch_size=16, relevant_frac=0.25, single_image_frac=0.3))
+    flagged, uniform = 0, 0
+    for i in range(400):
+        b = loader.batch(i)
+        single, rel = b["single_image"], b["relevant"]
+        assert not (single & rel).any(), "relevant items are never single images"
+        k = int(single.sum())
+        assert single[16 - k:].all(), "single images come last"
+        flagged, uniform = flagged + k, uniform + int((~rel).sum())
+    within(flagged / uniform, 0.3, uniform)
+
+
+def test_stochastic_rounding_at_batch_one(ds):
+    loader = SequenceLoader(ds, cfg(batch_size=1, single_image_frac=0.3))
+    share = np.mean([bool(loader.batch(i)["single_image"][0]) for i in range(2000)])
+    within(share, 0.3, 2000)
+    rng = np.random.default_rng(0)
+    assert np.mean([stochastic_round(2.25, rng) for _ in range(4000)]) == pytest.approx(2.25, abs=0.05)
+
+
+def test_action_label_prefix(ds):
+    """The FIRST train episodes in dataset order keep labels, nearest to the frame share."""
+    loader = SequenceLoader(ds, cfg(batch_size=64, action_label_frac=0.3))
+    frames = np.array([e.frames for e in loader.episodes])
+    k = int(loader.labeled.sum())
+    assert loader.labeled[:k].all() and not loader.labeled[k:].any()
+    assert abs(frames[:k].sum() / frames.sum() - 0.3) <= frames.max() / frames.sum() / 2
+    # Measured: items from labeled episodes ≈ their share of windows; masks follow the episode.
+    windows = frames - 6 + 1
+    p = windows[:k].sum() / windows.sum()
+    hits, n = 0, 0
+    for i in range(60):
+        b = loader.batch(i)
+        lab = torch.from_numpy(loader.labeled)[b["episode"]]
+        assert torch.equal(b["action_mask"][:, 1:], lab[:, None].expand(-1, 5))
+        assert (b["action"][~b["action_mask"]] == 0).all()
+        hits, n = hits + int(lab.sum()), n + 64
+    within(hits / n, p, n)
+
+
+def test_action_label_fraction_extremes_and_holdout(ds):
+    none = SequenceLoader(ds, cfg(action_label_frac=0.0))
+    assert not none.labeled.any() and not none.batch(0)["action_mask"].any()
+    assert SequenceLoader(ds, cfg(action_label_frac=1.0)).labeled.all()
+    held = SequenceLoader(ds, cfg(action_label_frac=0.0), split="holdout")
+    assert held.labeled.all(), "the holdout keeps labels for action-conditioned evaluation"
+
+
+def test_action_label_domains(ds):
+    loader = SequenceLoader(ds, cfg(action_label_domains=["overworld"]))
+    for e, lab in zip(loader.episodes, loader.labeled):
+        assert lab == (e.domain == "overworld")
+    half = SequenceLoader(ds, cfg(action_label_domains=["overworld"], action_label_frac=0.5))
+    over = [lab for e, lab in zip(half.episodes, half.labeled) if e.domain == "overworld"]
+    assert over[0] and not over[-1] and not any(
+        lab for e, lab in zip(half.episodes, half.labeled) if e.domain == "nether")
+
+
+def test_labeled_prefix():
+    assert labeled_prefix(np.array([10, 10, 10, 10]), 0.5) == 2
+    assert labeled_prefix(np.array([10, 10, 10, 10]), 0.0) == 0
+    assert labeled_prefix(np.array([10, 10, 10, 10]), 1.0) == 4
+    assert labeled_prefix(np.array([100, 1, 1]), 0.3) == 0  # 0 frames is nearer to 30.6 than 100
+
+
+def test_alternating_and_long_only_lengths(ds):
+    alt = SequenceLoader(ds, cfg(long_every=4))
+    lengths = [alt.batch(i)["image"].shape[1] for i in range(12)]
+    assert lengths == [6, 6, 6, 12] * 3
+    assert [SequenceLoader(ds, cfg()).batch(i)["image"].shape[1] for i in range(5)] == [6] * 5
+    long = SequenceLoader(ds, cfg(length_schedule="long", long_every=4))
+    assert {long.batch(i)["image"].shape[1] for i in range(6)} == {12}
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def test_errors(ds):
+    with pytest.raises(ConfigError, match="unknown events.*'nope'.*valid: collect_wood"):
+        SequenceLoader(ds, cfg(tasks=["nope"]))
+    with pytest.raises(DatasetError, match="no 'train' episode has T=500 frames"):
+        SequenceLoader(ds, cfg(long_every=2, long_seq_len=500))
+    with pytest.raises(DatasetError, match="no window of T=6 frames containing an event"):
+        SequenceLoader(ds, cfg(relevant_frac=0.5, tasks=["collect_stone"]))
+    with pytest.raises(ConfigError, match="long_seq_len=3 must be ≥ loader.seq_len=6"):
+        SequenceLoader(ds, cfg(long_every=2, long_seq_len=3))
+    with pytest.raises(ConfigError, match="split 'test'"):
+        SequenceLoader(ds, cfg(), split="test")
+    with pytest.raises(DatasetError, match="does not exist"):
+        SequenceLoader(ds.root / "missing", cfg())
+
+
+def test_config_fields_validate():
+    with pytest.raises(ConfigError, match="loader.seq_len=0"):
+        dataclasses.replace(LoaderConfig(), seq_len=0)
