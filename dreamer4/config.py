@@ -91,7 +91,7 @@ class LoaderConfig:
     length_schedule: Literal["alternating", "long"] = "alternating"  # "long": only T2 (finetuning)
     single_image_frac: float = 0.3  # share of uniform items flagged as single images (no time)
     relevant_frac: float = 0.0  # share of items drawn to contain a task event
-    tasks: list[str] | None = None  # events that define relevance / task ids; None = all achievements
+    tasks: list[str] | None = None  # events that define relevance / task ids; None = envs.tasks.AGENT_TASKS
     action_label_frac: float = 1.0  # share of train frames (first episodes in order) keeping action labels
     action_label_domains: list[Literal["overworld", "nether"]] | None = None  # None = every domain
     seed: int = 0

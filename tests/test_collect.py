@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,12 +50,26 @@ class FailAt:
         return _Failing(seed, self.step if seed == self.seed else -1, self.kill)
 
 
-def test_tiny_collect(tmp_path):
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """One tiny collected dataset (3 episodes × ≤ 40 steps); tests work on copies."""
+    root = tmp_path_factory.mktemp("collect") / "base"
+    collect(tiny(), out=root, progress=False)
+    return root
+
+
+@pytest.fixture
+def copy(base, tmp_path):
+    shutil.copytree(base, tmp_path / "ds")
+    return tmp_path / "ds"
+
+
+def test_tiny_collect(base):
     cfg = tiny()
-    ds = collect(cfg, out=tmp_path / "ds", progress=False)
+    ds = Dataset.open(base)
     assert [(e.index, e.seed, e.domain) for e in ds.episodes] == [(i, i, "overworld") for i in range(3)]
     assert [e.split for e in ds.episodes] == ["holdout", "train", "train"]
-    m = json.loads((tmp_path / "ds" / MANIFEST_NAME).read_text())
+    m = json.loads((base / MANIFEST_NAME).read_text())
     assert m["counts"]["episodes"] == 3 and m["identity"] == identity(cfg, random_policy)
     assert m["runs"][0]["config_hash"] and m["runs"][0]["provenance"]["git_commit"] is not None
     ds.verify()
@@ -71,9 +86,8 @@ def test_tiny_collect(tmp_path):
         np.testing.assert_array_equal(ep.events[1:], np.diff(ep.achievements, axis=0) > 0)
 
 
-def test_rerun_skips_and_extends(tmp_path):
-    root = tmp_path / "ds"
-    collect(tiny(), out=root, progress=False)
+def test_rerun_skips_and_extends(copy):
+    root = copy
     before = stamps(root)
     collect(tiny(), out=root, progress=False)  # nothing to do
     assert stamps(root) == before
@@ -85,9 +99,8 @@ def test_rerun_skips_and_extends(tmp_path):
     assert len(ds.manifest["runs"]) == 2
 
 
-def test_different_config_is_refused(tmp_path):
-    root = tmp_path / "ds"
-    collect(tiny(), out=root, progress=False)
+def test_different_config_is_refused(copy):
+    root = copy
     with pytest.raises(DatasetError, match=r"different config.*collect\.length: dataset has 40, this run has 30"):
         collect(tiny("collect.length=30"), out=root, progress=False)
     with pytest.raises(DatasetError, match=r"contractor\.noise"):
@@ -108,7 +121,8 @@ def test_interrupted_collect_resumes(tmp_path, kill):
     finished episodes stay listed, and the rerun records only what is missing."""
     root = tmp_path / "ds"
     cfg = tiny("collect.workers=2")
-    with pytest.raises(RuntimeError, match="episode overworld-1 \\(seed 1\\) failed"):
+    match = "worker process died.*overworld episodes \\[.*1.*\\]" if kill else "episode overworld-1 \\(seed 1\\) failed"
+    with pytest.raises(RuntimeError, match=match):
         collect(cfg, out=root, policy=FailAt(seed=1, step=20, kill=kill), progress=False)
     assert not (root / "episodes" / "overworld-000001.npz").exists()
     for path in (root / "episodes").glob("*.npz"):
@@ -130,10 +144,9 @@ def test_in_process_failure_keeps_finished(tmp_path):
     assert [e.index for e in Dataset.open(root).episodes] == [0, 1]
 
 
-def test_finished_but_unlisted_episode_is_adopted(tmp_path):
+def test_finished_but_unlisted_episode_is_adopted(copy):
     """Killed between writing an episode and listing it: the rerun adopts the file."""
-    root = tmp_path / "ds"
-    collect(tiny(), out=root, progress=False)
+    root = copy
     m = json.loads((root / MANIFEST_NAME).read_text())
     m["episodes"] = m["episodes"][:1]
     (root / MANIFEST_NAME).write_text(json.dumps(m))
@@ -171,11 +184,12 @@ def test_cli(tmp_path):
     assert rc == 0 and len(Dataset.open(out)) == 2
 
 
-def test_collect_is_deterministic_and_holds_both_domains(tmp_path):
+def test_collect_is_deterministic_and_holds_both_domains(base, tmp_path):
+    """Same config → byte-identical episode files (a fresh process-free run vs the fixture's)."""
     a = collect(tiny("collect.episodes=2"), out=tmp_path / "a", progress=False)
-    b = collect(tiny("collect.episodes=2"), out=tmp_path / "b", progress=False)
-    assert [e.sha256 for e in a.episodes] == [e.sha256 for e in b.episodes]
+    assert [e.sha256 for e in a.episodes] == [e.sha256 for e in Dataset.open(base).episodes[:2]]
     both = collect(tiny("collect.episodes=2"), out=tmp_path / "a", domain="nether", progress=False)
     assert [(e.index, e.domain) for e in both.episodes] == [
         (0, "overworld"), (0, "nether"), (1, "overworld"), (1, "nether")]
+    assert both.manifest["counts"]["by_domain"]["nether"] == {"train": 1, "holdout": 1}
     assert not np.array_equal(both.read(0).image[0], both.read(1).image[0])

@@ -82,7 +82,7 @@ def test_layout_is_a_superset_of_crafter_recorder(tmp_path):
         _, _, done, _ = env.step(1)
     (rec_file,) = (tmp_path / "rec").glob("*.npz")
     rec = dict(np.load(rec_file))
-    ours = record_episode(CrafterEnv(0, length=6), RandomPolicy(0), 6, seed=0, domain="overworld")
+    ours = record_episode(CrafterEnv(0, length=6), RandomPolicy(0), 6)
     write_episode(tmp_path / "ours.npz", ours)
     mine = dict(np.load(tmp_path / "ours.npz"))
     missing = set(rec) - set(mine)

@@ -312,3 +312,22 @@ def test_errors(ds):
 def test_config_fields_validate():
     with pytest.raises(ConfigError, match="loader.seq_len=0"):
         dataclasses.replace(LoaderConfig(), seq_len=0)
+
+
+def test_default_tasks_are_the_agent_tasks(tmp_path):
+    """With Crafter's event columns, task ids are indices into envs.tasks.AGENT_TASKS."""
+    import crafter
+
+    from dreamer4.envs.tasks import AGENT_TASKS
+
+    names = tuple(crafter.constants.achievements)  # sorted: a different order than AGENT_TASKS
+    ep = fake_episode(0, 30, "overworld")
+    events = np.zeros((31, len(names)), bool)
+    events[10, names.index("place_table")] = True
+    ep = dataclasses.replace(ep, events=events, achievements=np.cumsum(events, 0).astype(np.int32),
+                             event_names=names)
+    ds = write_dataset(tmp_path / "ds", [ep], ["train"], identity={})
+    loader = SequenceLoader(ds, cfg(relevant_frac=1.0))
+    assert loader.tasks == AGENT_TASKS != names
+    b = loader.batch(0)
+    assert (b["task"] == AGENT_TASKS.index("place_table")).all() and (b["task_reward"].sum(1) == 1).all()

@@ -32,6 +32,7 @@ import dataclasses
 import time
 import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from fractions import Fraction
 from multiprocessing import get_context
 from pathlib import Path
@@ -40,6 +41,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from dreamer4.config import Config, run_record
+from dreamer4.envs.crafter import ACHIEVEMENTS, INVENTORY_ITEMS, CrafterEnv
 from dreamer4.data.episodes import (
     EPISODE_DIR,
     EPISODE_VERSION,
@@ -103,37 +105,24 @@ POLICIES: dict[str, PolicyFactory] = {"contractor": contractor_policy, "random":
 
 
 def policy_name(policy: PolicyFactory) -> str:
-    """Name recorded in the dataset identity (a factory may set `.name`)."""
-    return getattr(policy, "name", None) or f"{policy.__module__}.{getattr(policy, '__qualname__', type(policy).__qualname__)}"
+    """Name recorded in the dataset identity: the factory's `.name`, else its qualified name."""
+    qualname = getattr(policy, "__qualname__", type(policy).__qualname__)
+    return getattr(policy, "name", None) or f"{policy.__module__}.{qualname}"
 
 
 # --------------------------------------------------------------------------- env
 
 
-def make_env(cfg: Config, seed: int):
-    from dreamer4.envs.crafter import CrafterEnv
-
+def make_env(cfg: Config, seed: int) -> CrafterEnv:
     return CrafterEnv.from_config(cfg.env, seed)
-
-
-def _event_names() -> tuple[str, ...]:
-    from dreamer4.envs.crafter import ACHIEVEMENTS
-
-    return ACHIEVEMENTS
-
-
-def _inventory_names() -> tuple[str, ...]:
-    from dreamer4.envs.crafter import INVENTORY_ITEMS
-
-    return INVENTORY_ITEMS
 
 
 # --------------------------------------------------------------------------- one episode
 
 
-def record_episode(env, policy: Policy, length: int, *, seed: int, domain: str) -> Episode:
+def record_episode(env: CrafterEnv, policy: Policy, length: int) -> Episode:
     """Play up to `length` steps from `env.reset()`; stop at the env's `done` (death)."""
-    names, inv_names = _event_names(), _inventory_names()
+    names, inv_names = ACHIEVEMENTS, INVENTORY_ITEMS
     col = {n: j for j, n in enumerate(names)}
     obs = env.reset()
     policy.reset()
@@ -178,8 +167,8 @@ def record_episode(env, policy: Policy, length: int, *, seed: int, domain: str) 
         inventory=np.stack(inventory),
         event_names=names,
         inventory_names=inv_names,
-        domain=domain,
-        seed=seed,
+        domain=env.domain,
+        seed=env.seed,
         extras=extras,
     )
 
@@ -196,7 +185,7 @@ def _record_to_file(cfg: Config, policy: PolicyFactory, index: int, root: str) -
     t0 = time.perf_counter()
     seed = cfg.collect.seed + index
     env = make_env(cfg, seed)
-    ep = record_episode(env, policy(cfg, seed), cfg.collect.length, seed=seed, domain=cfg.env.domain)
+    ep = record_episode(env, policy(cfg, seed), cfg.collect.length)
     rel = episode_file(cfg.env.domain, index)
     digest = write_episode(Path(root) / rel, ep)
     info = _entry(cfg, index, rel, ep.length, digest, (Path(root) / rel).stat().st_size)
@@ -322,7 +311,12 @@ def collect(cfg: Config, out: str | Path | None = None, domain: str | None = Non
     finally:
         flush()
         bar.close()
-    return Dataset.open(root)
+    ds = Dataset.open(root)
+    if progress:
+        c = ds.manifest["counts"]
+        print(f"dataset {str(root)!r}: {c['episodes']} episodes ({c['train']} train, {c['holdout']} "
+              f"holdout), {c['steps']} steps; recorded {len(todo)} now")
+    return ds
 
 
 def _run_one(cfg, policy, index, root) -> dict:
@@ -331,6 +325,20 @@ def _run_one(cfg, policy, index, root) -> dict:
     except Exception as e:
         raise RuntimeError(f"collect: episode {cfg.env.domain}-{index} (seed {cfg.collect.seed + index}) "
                            f"failed: {type(e).__name__}: {e}") from e
+
+
+def _failure(cfg, futures, fut, exc: BaseException) -> RuntimeError:
+    if isinstance(exc, BrokenProcessPool):  # every unfinished future fails with this
+        lost = sorted(futures[f] for f in futures if not f.done() or f.exception() is not None)
+        error = RuntimeError(
+            f"collect: a worker process died (killed or crashed) while recording {cfg.env.domain} "
+            f"episodes {lost}; finished episodes are kept, rerun to resume")
+    else:
+        i = futures[fut]
+        error = RuntimeError(f"collect: episode {cfg.env.domain}-{i} (seed {cfg.collect.seed + i}) "
+                             f"failed: {type(exc).__name__}: {exc}")
+    error.__cause__ = exc
+    return error
 
 
 def _run_pool(cfg, policy, todo, root, done_one) -> None:
@@ -345,14 +353,11 @@ def _run_pool(cfg, policy, todo, root, done_one) -> None:
         while pending and error is None:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
-                if fut.exception() is not None:
-                    i = futures[fut]
-                    error = RuntimeError(
-                        f"collect: episode {cfg.env.domain}-{i} (seed {cfg.collect.seed + i}) failed: "
-                        f"{type(fut.exception()).__name__}: {fut.exception()}")
-                    error.__cause__ = fut.exception()
-                else:
+                exc = fut.exception()
+                if exc is None:
                     done_one(fut.result()[0])
+                elif error is None:
+                    error = _failure(cfg, futures, fut, exc)
         if error is not None:
             for fut in pending:
                 fut.cancel()

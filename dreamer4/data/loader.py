@@ -16,8 +16,9 @@ Batch dict (torch tensors):
     reward        (B, T) float32   env reward on entering frame t
     done          (B, T) bool      the episode terminated on entering frame t (death/time limit)
     events        (B, T, E) bool   columns = `loader.event_names` (all achievements)
-    task          (B,) int64       index into `loader.tasks`: relevant items → the task whose event
-                                   the window contains; uniform items → a uniformly random task
+    task          (B,) int64       index into `loader.tasks` (default `envs.tasks.AGENT_TASKS`, so
+                                   ids are the agent's one-hot task ids): relevant items → the task
+                                   whose event the window contains; uniform items → a random task
     task_reward   (B, T) float32   1 where the item's task event fires (paper: sparse task reward)
     relevant      (B,) bool        item drawn to contain a task event (BC / reward half)
     single_image  (B,) bool        treat the item's T frames as T separate images (the model masks
@@ -29,7 +30,7 @@ Choices (see docs/data.md):
 - Uniform items: windows of T frames uniform over all valid windows of all episodes (a window
   never crosses episodes; episodes shorter than T frames are skipped for that T).
 - Relevant items (`relevant_frac`): a task-event occurrence (frame n, task k) is drawn uniformly
-  among the split's occurrences of `cfg.tasks` (None = every achievement), then the window start
+  among the split's occurrences of the tasks' events, then the window start
   uniformly among windows that contain the transition that fired it (frames n-1 and n).
 - Per-batch counts use stochastic rounding: `n = floor(B·f) + Bernoulli(frac(B·f))`, so every
   batch has the nearest counts and the long-run share is exactly `f` even at B = 1. Items are
@@ -53,6 +54,7 @@ import torch
 
 from dreamer4.config import ConfigError, LoaderConfig
 from dreamer4.data.episodes import DOMAINS, SPLITS, Dataset, DatasetError, EpisodeInfo
+from dreamer4.envs.tasks import AGENT_TASKS
 
 
 def stochastic_round(x: float, rng: np.random.Generator) -> int:
@@ -170,8 +172,8 @@ class SequenceLoader:
         self.is_first[self.ep_start[:-1]] = True
 
     def _resolve_tasks(self, tasks: list[str] | None) -> tuple[str, ...]:
-        if tasks is None:
-            return self.event_names
+        if tasks is None:  # the agent's task ids; a non-Crafter event set uses its own columns
+            return AGENT_TASKS if set(AGENT_TASKS) <= set(self.event_names) else self.event_names
         unknown = [t for t in tasks if t not in self.event_names]
         if unknown:
             raise ConfigError(f"loader.tasks: unknown events {unknown}; valid: {', '.join(self.event_names)}")

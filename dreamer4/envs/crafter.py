@@ -47,6 +47,7 @@ import colorsys
 import dataclasses
 import functools
 import pathlib
+import time
 from collections import defaultdict
 from dataclasses import dataclass
 
@@ -133,6 +134,7 @@ class WorldgenParams:
     water: float = 0.3
     lava_lake_noise: float | None = None  # water cells become lava where noise exceeds this
     tree_draw: float = 0.8
+    min_diamonds: int = 0  # top up with diamonds in random stone cells (0: stock, no draws)
 
 
 OVERWORLD_WORLDGEN = WorldgenParams()
@@ -148,6 +150,7 @@ NETHER_WORLDGEN = WorldgenParams(
     diamond_mountain=0.08,  # diamonds compete with the extra coal/iron/tunnels: widen their band
     lava_lake_noise=0.3,
     tree_draw=0.6,  # less grassland, so denser trees keep wood within reach
+    min_diamonds=3,  # 1 in 8 shifted worlds had none; a diamond run must stay possible
 )
 
 
@@ -162,6 +165,7 @@ def generate_world(world, player, params: WorldgenParams = OVERWORLD_WORLDGEN) -
     for x in range(world.area[0]):
         for y in range(world.area[1]):
             _set_material(world, (x, y), player, tunnels, simplex, params)
+    _top_up_diamonds(world, player, params.min_diamonds)
     for x in range(world.area[0]):
         for y in range(world.area[1]):
             _set_object(world, (x, y), player, tunnels)
@@ -212,6 +216,16 @@ def _set_material(world, pos, player, tunnels, simplex, p: WorldgenParams):
             world[x, y] = "grass"
 
 
+def _top_up_diamonds(world, player, minimum):
+    missing = minimum - int(world.count("diamond"))
+    if missing <= 0:
+        return
+    cells = np.argwhere(world.mask(0, world.area[0], 0, world.area[1], "stone"))  # (x, y) order
+    cells = cells[np.abs(cells - player.pos).sum(1) > 8]  # not at the spawn
+    for i in world.random.choice(len(cells), min(missing, len(cells)), replace=False):
+        world[cells[i]] = "diamond"
+
+
 def _set_object(world, pos, player, tunnels):
     x, y = pos
     uniform = world.random.uniform
@@ -258,7 +272,7 @@ class Recolour:
     grey_only: bool = False
 
 
-_BLACKSTONE = Recolour(val=0.5, tint=(60, 20, 50), tint_amount=0.25)
+_BLACKSTONE = Recolour(val=0.45, tint=(60, 20, 50), tint_amount=0.25)
 _CRIMSON_WOOD = Recolour(hue=340, sat=1.1, val=0.85)
 _WARPED = Recolour(hue=175, sat=1.0, val=0.9)  # teal "warped" vegetation
 _HEAT = Recolour(tint=(150, 20, 0), tint_amount=0.3)  # creatures, player, icons: red light
@@ -266,10 +280,10 @@ _HEAT = Recolour(tint=(150, 20, 0), tint_amount=0.3)  # creatures, player, icons
 # Every Crafter texture name gets an entry (test-checked); tools recolour their wood/stone.
 NETHER_PALETTE: dict[str, Recolour] = {
     "grass": Recolour(hue=355, sat=0.8, val=0.7),  # netherrack
-    "sand": Recolour(hue=25, sat=0.55, val=0.5),  # soul sand
-    "path": Recolour(hue=35, sat=0.25, val=0.8),  # ash floor, lighter than blackstone
+    "sand": Recolour(hue=25, sat=0.6, val=0.4),  # soul sand
+    "path": Recolour(hue=35, sat=0.15, val=0.95),  # ash floor, lighter than blackstone
     "stone": _BLACKSTONE,
-    "coal": dataclasses.replace(_BLACKSTONE, val=0.6, grey_only=True),  # lighter: black speckles show
+    "coal": dataclasses.replace(_BLACKSTONE, val=0.7, grey_only=True),  # lighter: black speckles show
     "iron": dataclasses.replace(_BLACKSTONE, grey_only=True),
     "diamond": dataclasses.replace(_BLACKSTONE, grey_only=True),
     "water": Recolour(hue=285, sat=0.8, val=0.8),  # violet fluid, unlike lava
@@ -426,8 +440,10 @@ class CrafterEnv(crafter.Env):
             raise ValueError(f"unknown domain {domain!r}; valid domains: {', '.join(DOMAINS)}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise TypeError(f"seed must be an int, got {seed!r}")
-        if size < VIEW[0]:
-            raise ValueError(f"size must be at least {VIEW[0]} pixels, got {size}")
+        if isinstance(size, bool) or not isinstance(size, int) or size < VIEW[0]:
+            raise ValueError(f"size must be an int ≥ {VIEW[0]} pixels, got {size!r}")
+        if isinstance(length, bool) or not isinstance(length, int) or length < 1:
+            raise ValueError(f"length must be a positive int, got {length!r}")
         super().__init__(area=AREA, view=VIEW, size=(size, size), reward=True,
                          length=length, seed=int(seed))
         self._domain = domain
@@ -549,6 +565,85 @@ class CrafterEnv(crafter.Env):
         return obs, reward, done, info
 
     def render(self, size=None) -> np.ndarray:
-        # Night grain of the frame after step t is seeded by (world seed, t): fix (b).
+        """Frame of the current state, (size, size, 3) uint8; `size` defaults to the env's.
+
+        Stock `crafter.Env.render` with two changes: `size` may be an int or a pair, and the
+        night grain is seeded by (world seed, step) (fix (b)).
+        """
+        size = self._size if size is None else np.array(
+            size if hasattr(size, "__len__") else (size, size))
         self._local_view.noise_seed = [self._world_seed, self._step]
-        return super().render(size)
+        unit = size // self._view
+        canvas = np.zeros(tuple(size) + (3,), np.uint8)
+        local_view = self._local_view(self._player, unit)
+        item_view = self._item_view(self._player.inventory, unit)
+        view = np.concatenate([local_view, item_view], 1)
+        border = (size - (size // self._view) * self._view) // 2
+        (x, y), (w, h) = border, view.shape[:2]
+        canvas[x : x + w, y : y + h] = view
+        return canvas.transpose((1, 0, 2))
+
+
+# --------------------------------------------------------------------------- measurements
+
+
+def material_counts(seed: int, domain: str = "overworld", worldgen_shift: bool = True) -> dict:
+    """Cells per material and creatures per kind in the freshly generated world of `seed`."""
+    env = CrafterEnv(seed, domain=domain, worldgen_shift=worldgen_shift)
+    env.reset()
+    counts = {m: int(env.world.count(m)) for m in MATERIALS}
+    for obj in env.world.objects:
+        counts[type(obj).__name__.lower()] = counts.get(type(obj).__name__.lower(), 0) + 1
+    return counts
+
+
+def steps_per_second(make_env, steps: int, seed: int = 0) -> float:
+    """Env steps per second (after reset) under a fixed uniform-random action sequence."""
+    env = make_env()
+    env.reset()
+    acts = np.random.RandomState(seed).randint(0, len(ACTION_NAMES), size=steps).tolist()
+    start = time.perf_counter()
+    for a in acts:
+        env.step(a)
+    return steps / (time.perf_counter() - start)
+
+
+def main(argv=None) -> None:
+    """`python -m dreamer4.envs.crafter counts|bench`: the numbers quoted in docs/tasks.md."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m dreamer4.envs.crafter")
+    parser.add_argument("what", choices=("counts", "bench"))
+    parser.add_argument("--seeds", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--reps", type=int, default=5)
+    args = parser.parse_args(argv)
+    if args.what == "counts":
+        for domain in DOMAINS:
+            rows = [material_counts(s, domain) for s in range(args.seeds)]
+            keys = list(dict.fromkeys(k for r in rows for k in r))
+            print(f"{domain} (seeds 0..{args.seeds - 1}): key mean min max")
+            for k in keys:
+                v = [r.get(k, 0) for r in rows]
+                print(f"  {k:9s} {np.mean(v):7.1f} {min(v):5d} {max(v):5d}")
+        return
+    makers = {
+        "stock crafter.Env": lambda: crafter.Env(seed=0),
+        "CrafterEnv overworld": lambda: CrafterEnv(0),
+        "CrafterEnv nether": lambda: CrafterEnv(0, domain="nether"),
+    }
+    rates = {k: [] for k in makers}
+    for rep in range(args.reps):  # interleaved, so load changes hit all three alike
+        for name, make in makers.items():
+            rates[name].append(steps_per_second(make, args.steps, seed=rep))
+    base = np.median(rates["stock crafter.Env"])
+    for name, r in rates.items():
+        print(f"{name:22s} median {np.median(r):7.0f} steps/s  ({np.median(r) / base:.2f}x stock)")
+    start = time.perf_counter()
+    for s in range(3):
+        CrafterEnv(s).reset()
+    print(f"reset (world generation): {(time.perf_counter() - start) / 3:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
