@@ -172,7 +172,9 @@ class DynamicsConfig:
     action_tokens: int = 1  # S_a tokens per frame; every action component is encoded into all S_a
     agent_tokens: int = 0  # agent-token slot (agent phases); nothing else attends to it; 0 = no slot
     action_space: Literal["crafter", "keyboard_mouse", "continuous7"] = "crafter"  # `dreamer4.actions`
-    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    # Default: the final architecture (GQA, long context every 4 layers, time-factorized).
+    transformer: TransformerConfig = field(default_factory=lambda: TransformerConfig(
+        kv_heads=1, temporal_every=4, temporal_mode="time"))
 
 
 @dataclass

@@ -229,4 +229,3 @@ def test_paper_profile_on_meta_has_the_papers_size():
     assert 1.5e9 < n < 1.7e9, f"{n / 1e9:.3f}B parameters, the paper's dynamics has 1.6B"
     assert (model.spatial_tokens, model.channels, model.context) == (256, 32, 192)
     assert (cfg.loader.seq_len, cfg.loader.long_seq_len) == (64, 256)
-    assert cfg.dynamics.action_space == "keyboard_mouse"

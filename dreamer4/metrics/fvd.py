@@ -15,7 +15,7 @@ Notable choices:
   stats with different extractor ids are refused.
 - Holdout statistics are cached on disk (`holdout_stats`) keyed by the dataset checksum, a
   description of how clips were chunked, and the extractor id; files are written atomically.
-- Precision (fp32 or bf16 autocast) is part of the extractor id: bf16 features are close to, but
+- Precision (fp32 or bf16) is part of the extractor id: bf16 features are close to, but
   not the same as, fp32 features (measured in docs/metrics.md).
 
 Shapes: clips `(N, T=16, H, W, 3)` uint8; features `(N, D=400)`.
@@ -23,7 +23,6 @@ Shapes: clips `(N, T=16, H, W, 3)` uint8; features `(N, D=400)`.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import io
 import json
@@ -136,24 +135,31 @@ def fvd_from_stats(gen: FVDStats, ref: FVDStats) -> FVDResult:
 
 class Precision(str, Enum):
     FP32 = "fp32"
-    BF16 = "bf16"  # CPU autocast: convs run in bfloat16 (AMX where present), the rest in fp32
+    BF16 = "bf16"  # weights and activations in bfloat16 (AMX on recent Xeons); logits pooled in fp32
 
 
-_PRECISION_CONTEXT: dict[Precision, Callable[[], contextlib.AbstractContextManager]] = {
-    Precision.FP32: contextlib.nullcontext,
-    Precision.BF16: lambda: torch.autocast("cpu", dtype=torch.bfloat16),
-}
+_PRECISION_DTYPE = {Precision.FP32: torch.float32, Precision.BF16: torch.bfloat16}
 
 
 class I3DFeatures:
-    """Callable: uint8 clips `(N, 16, H, W, 3)` → float64 I3D logits `(N, 400)`, in batches."""
+    """Callable: uint8 clips `(N, 16, H, W, 3)` → float64 I3D logits `(N, 400)`, in batches.
 
-    def __init__(self, batch_size: int = 4, precision: Precision | str = Precision.FP32):
+    Precision and compilation are applied here, from outside the network. `compile=True` runs
+    `torch.compile` with inductor weight freezing (fuses conv + bias + ReLU and pre-packs oneDNN
+    weights); it costs 1–3 minutes once per process and batch size, so it pays off for the
+    hundreds of clips of an FVD evaluation, not for a test. With compile the last partial batch is
+    padded to `batch_size` (padding rows are dropped) so that only one shape is ever compiled.
+    """
+
+    def __init__(self, batch_size: int = 4, precision: Precision | str = Precision.FP32, compile: bool = False):
         if batch_size < 1:
             raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
         self.batch_size = batch_size
         self.precision = Precision(precision)
-        self.model = load_i3d()
+        self.dtype = _PRECISION_DTYPE[self.precision]
+        self.model = load_i3d().to(self.dtype)
+        self.compiled = compile
+        self._forward = torch.compile(self.model, options={"freezing": True}) if compile else self.model
 
     @property
     def extractor_id(self) -> str:
@@ -164,10 +170,13 @@ class I3DFeatures:
             shape = tuple(clips.shape) if hasattr(clips, "shape") else type(clips).__name__
             raise ValueError(f"clips must be uint8 (N, {CLIP_LEN}, H, W, 3), got {shape}")
         out = []
-        with torch.inference_mode(), _PRECISION_CONTEXT[self.precision]():
+        with torch.inference_mode():
             for s in range(0, clips.shape[0], self.batch_size):
-                x = preprocess(clips[s : s + self.batch_size])  # validates dtype / shape
-                out.append(self.model(x).float().numpy().astype(np.float64))
+                x = preprocess(clips[s : s + self.batch_size]).to(self.dtype)  # validates dtype / shape
+                n = x.shape[0]
+                if self.compiled and n < self.batch_size:
+                    x = torch.cat([x, x[-1:].expand(self.batch_size - n, *x.shape[1:])])
+                out.append(self._forward(x)[:n].float().numpy().astype(np.float64))
         return np.concatenate(out) if out else np.zeros((0, 400))
 
     def stats(self, clips) -> FVDStats:

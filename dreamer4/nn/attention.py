@@ -16,8 +16,9 @@ n frames held by the cache, P = hd / 2 rotary pairs.
   SDPA gets `enable_gqa=True`, the soft-cap path folds the G query heads into rows of one
   matmul), QK-norm (RMSNorm over hd), RoPE, attention-logit soft capping.
 - Soft capping `cap · tanh(logits / cap)` cannot run inside SDPA, so with `softcap` set the
-  attention is explicit math: logits are materialised (fp32 after the matmul, also under
-  bf16 autocast), capped, masked, softmaxed. Cost is measured in docs/transformer.md.
+  attention is explicit math: the (L, M) logits are materialised, capped, masked and
+  softmaxed in four passes (under bf16 autocast in bf16, like the matmul that makes them).
+  Cost is measured in docs/transformer.md.
 - `KVCache` streams frames: per temporal layer it keeps post-norm, post-RoPE K/V of the last
   C − 1 frames in a preallocated buffer laid out for that layer's attention, so a pass for a new
   frame writes its K/V into a scratch slot and attends to a view — no copy of the past per
@@ -193,14 +194,18 @@ def attend(q, k, v, mask: torch.Tensor | None, softcap: float | None) -> torch.T
     N, H, L, hd = q.shape
     Hkv, M = k.shape[1], k.shape[2]
     G = H // Hkv
-    # Fold the G query heads of a KV head into rows: one (G·L, hd) × (hd, M) matmul per KV head.
-    qg = q.reshape(N, Hkv, G * L, hd)
-    logits = torch.matmul(qg, k.transpose(-1, -2)).float()  # (N, Hkv, G·L, M); fp32 for tanh/softmax
-    logits = torch.tanh(logits * (1.0 / (math.sqrt(hd) * softcap))) * softcap
-    logits = logits.view(N, Hkv, G, L, M)
-    if mask is not None:
-        logits = logits.masked_fill(~mask, float("-inf"))
-    probs = logits.softmax(dim=-1).to(v.dtype).view(N, Hkv, G * L, M)
+    # Fold the G query heads of a KV head into rows: one (G·L, hd) × (hd, M) matmul per KV head,
+    # and fold 1/(sqrt(hd)·cap) into q (L·hd values, not L·M logits).
+    qg = (q * (1.0 / (math.sqrt(hd) * softcap))).reshape(N, Hkv, G * L, hd)
+    logits = torch.tanh(torch.matmul(qg, k.transpose(-1, -2))).view(N, Hkv, G, L, M)
+    if mask is None:
+        logits = logits * softcap
+    else:  # cap and mask in one pass: bias + cap · tanh(.), bias = 0 / -inf
+        bias = torch.zeros(mask.shape, dtype=logits.dtype, device=mask.device).masked_fill_(~mask, float("-inf"))
+        logits = torch.add(bias, logits, alpha=softcap)
+    # Under bf16 autocast the logits stay bf16 (as the matmul returns them); CPU and CUDA softmax
+    # kernels accumulate bf16 in fp32.
+    probs = logits.softmax(dim=-1).view(N, Hkv, G * L, M)
     return torch.matmul(probs, v).view(N, H, L, hd)
 
 
@@ -224,11 +229,12 @@ class Attention(nn.Module):
         B, T, S, _ = x.shape
         H, Hkv, hd = self.heads, self.kv_heads, self.head_dim
         q, k, v = self.qkv(x).split((H * hd, Hkv * hd, Hkv * hd), dim=-1)
-        q = self.q_norm(q.view(B, T, S, H, hd))
-        k = self.k_norm(k.view(B, T, S, Hkv, hd))
-        v = v.view(B, T, S, Hkv, hd)
+        dtype = q.dtype  # bf16 under autocast: QK-norm and RoPE run in fp32, one cast back
+        q = self.q_norm(q.reshape(B, T, S, H, hd).float())
+        k = self.k_norm(k.reshape(B, T, S, Hkv, hd).float())
         if rope is not None:
             q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+        q, k, v = q.to(dtype), k.to(dtype), v.reshape(B, T, S, Hkv, hd)
         if self.kind == "space":  # (B·T, H, S, hd): attention within each frame
             o = attend(q.reshape(B * T, S, H, hd).transpose(1, 2), k.reshape(B * T, S, Hkv, hd).transpose(1, 2),
                        v.reshape(B * T, S, Hkv, hd).transpose(1, 2), mask, self.softcap)
@@ -242,15 +248,15 @@ class Attention(nn.Module):
                 k, v = cache.extend(layer, self.kind, k, v)
             o = attend(q, k, v, mask, self.softcap)
             o = o.reshape(B, S, H, T, hd).permute(0, 3, 1, 2, 4).reshape(B, T, S, H * hd)
-        else:  # dense, (B, H, T·S, hd): all tokens of the frames in the window
-            q = q.permute(0, 3, 1, 2, 4).reshape(B, H, T * S, hd)
+        else:  # dense, (B, H, T·S, hd): all tokens of the frames in the window (views, no copy)
+            q = q.reshape(B, T * S, H, hd).transpose(1, 2)
             if cache is None:
-                k = k.permute(0, 3, 1, 2, 4).reshape(B, Hkv, T * S, hd)
-                v = v.permute(0, 3, 1, 2, 4).reshape(B, Hkv, T * S, hd)
+                k = k.reshape(B, T * S, Hkv, hd).transpose(1, 2)
+                v = v.reshape(B, T * S, Hkv, hd).transpose(1, 2)
             else:
                 k, v = cache.extend(layer, self.kind, k, v)
             o = attend(q, k, v, mask, self.softcap)
-            o = o.reshape(B, H, T, S, hd).permute(0, 2, 3, 1, 4).reshape(B, T, S, H * hd)
+            o = o.transpose(1, 2).reshape(B, T, S, H * hd)
         return self.out(o)
 
 

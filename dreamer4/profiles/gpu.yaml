@@ -9,3 +9,9 @@ tokenizer:
   encoder: {width: 512, depth: 8, heads: 8, kv_heads: 8, context: 32}
   decoder: {width: 512, depth: 8, heads: 8, kv_heads: 8, context: 32}
 train: {steps: 100000, precision: bf16}
+# dynamics (docs/dynamics.md): N_b·D_b = 1024 values → 64 spatial tokens × 16 channels.
+dynamics:
+  spatial_tokens: 64
+  registers: 8
+  transformer: {width: 512, depth: 12, heads: 8, kv_heads: 2, temporal_every: 4, temporal_mode: time, context: 32}
+sampling: {steps: 4, eval_rollouts: 8, eval_context: 8, eval_frames: 32}

@@ -9,3 +9,10 @@ tokenizer:
   encoder: {width: 192, depth: 4, heads: 4, kv_heads: 4, context: 16}
   decoder: {width: 192, depth: 4, heads: 4, kv_heads: 4, context: 16}
 train: {steps: 3000, time_budget_s: 1200, precision: bf16}
+# dynamics (docs/dynamics.md): N_b·D_b = 512 values → 32 spatial tokens × 16 channels (the
+# cascade's first rows use 8 × 64, as the paper's 64 → 256); sized for ≥ 20 FPS with decode on 2 cores.
+dynamics:
+  spatial_tokens: 32
+  registers: 4
+  transformer: {width: 128, depth: 4, heads: 4, kv_heads: 1, temporal_every: 4, temporal_mode: time, context: 16}
+sampling: {steps: 4, eval_rollouts: 4, eval_context: 4, eval_frames: 12}

@@ -10,3 +10,9 @@ tokenizer:
   encoder: {width: 32, depth: 1, heads: 2, kv_heads: 2, context: 4}
   decoder: {width: 32, depth: 1, heads: 2, kv_heads: 2, context: 4}
 train: {steps: 4, eval_every: 2, ckpt_every: 2, log_every: 1, precision: fp32}
+# dynamics (docs/dynamics.md): N_b·D_b = 64 values → 4 spatial tokens × 16 channels.
+dynamics:
+  spatial_tokens: 4
+  registers: 1
+  transformer: {width: 32, depth: 2, heads: 2, kv_heads: 1, temporal_every: 2, temporal_mode: time, context: 4}
+sampling: {steps: 2, eval_rollouts: 1, eval_context: 2, eval_frames: 3}
