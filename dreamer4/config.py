@@ -188,10 +188,13 @@ class ObjectiveConfig:
     loss_space: Literal["v", "x"] = "x"  # flow/bootstrap terms measured in v-space or x-space
     ramp: bool = True  # per-frame weight w(τ) = 0.9τ + 0.1; False = uniform weight
     k_max: int = 64  # finest step d_min = 1/k_max (power of two); grid of τ and of d
+    loss_rms_rate: float = 0.01  # EMA rate of the loss terms' running RMS (paper §3 loss normalization)
 
     def __post_init__(self):
         if self.k_max < 1 or self.k_max & (self.k_max - 1):
             raise ConfigError(f"objective.k_max={self.k_max} must be a power of two")
+        if not 0.0 < self.loss_rms_rate <= 1.0:
+            raise ConfigError(f"objective.loss_rms_rate={self.loss_rms_rate} must lie in (0, 1]")
 
 
 @dataclass

@@ -49,6 +49,29 @@ Policy = Callable[[Tensor, int], Any]  # (frame latent (B, N_b, D_b), t) -> acti
 Decoder = Callable[[Tensor], Tensor]  # frame latent (B, 1, N_b, D_b) -> pixels
 
 
+class StreamDecoder:
+    """Decoder callback over a causal tokenizer: frame latents → pixels one frame at a time with the
+    tokenizer's own KV cache (`tokenizer.decode_step`); `InteractiveSampler.reset` resets it."""
+
+    def __init__(self, tokenizer, batch_size: int = 1):
+        self.tokenizer = tokenizer
+        self.reset(batch_size)
+
+    def reset(self, batch_size: int) -> None:
+        self.cache = self.tokenizer.init_cache(batch_size)
+
+    @torch.inference_mode()
+    def prefill(self, z: Tensor) -> None:
+        """Feed context latents (B, T, N_b, D_b) so later frames decode with their past."""
+        for t in range(z.shape[1]):
+            self.tokenizer.decode_step(z[:, t], self.cache)
+
+    @torch.inference_mode()
+    def __call__(self, z: Tensor) -> Tensor:
+        """(B, 1, N_b, D_b) → (B, 1, H, W, 3) float frames in ≈ [0, 1]."""
+        return self.tokenizer.decode_step(z[:, 0], self.cache)[:, None]
+
+
 def snap_signal(tau: float, k_max: int) -> float:
     """Nearest signal level on the K_max grid of the discrete τ embedding."""
     if not 0.0 <= tau <= 1.0:
@@ -126,6 +149,10 @@ class InteractiveSampler:
         device = device or next(self.model.parameters()).device
         self.cache = self.model.init_cache(batch_size)
         self.frames = 0
+        if hasattr(self.decode, "reset"):
+            self.decode.reset(batch_size)
+            if context is not None:
+                self.decode.prefill(context)
         Tc = self._check_context(context)
         if Tc:
             B = context.shape[0]
@@ -179,6 +206,7 @@ class InteractiveSampler:
             raise ValueError("give either a policy or a fixed action sequence, not both")
         if decode and self.decode is None:
             raise ValueError("decode=True but the sampler has no decoder callback")
+        self._check_actions(actions, frames)
         if context is not None:
             batch_size = context.shape[0]
         space = self.model.space
@@ -205,6 +233,14 @@ class InteractiveSampler:
         return result
 
     @staticmethod
+    def _check_actions(actions, frames: int) -> None:
+        if actions is None:
+            return
+        T = (actions if torch.is_tensor(actions) else next(iter(actions.values()))).shape[1]
+        if T < frames:
+            raise ValueError(f"fixed actions cover {T} frames, {frames} are to be generated")
+
+    @staticmethod
     def _fixed(actions, t: int):
         """Step t of a (B, T, …) action value (tensor or dict per component)."""
         if isinstance(actions, dict):
@@ -221,6 +257,7 @@ class InteractiveSampler:
             raise ValueError("give either a policy or a fixed action sequence, not both")
         model, space = self.model, self.model.space
         device = next(model.parameters()).device
+        self._check_actions(actions, frames)
         Tc = self._check_context(context)
         if context is not None:
             batch_size = context.shape[0]

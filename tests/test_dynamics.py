@@ -229,3 +229,93 @@ def test_paper_profile_on_meta_has_the_papers_size():
     assert 1.5e9 < n < 1.7e9, f"{n / 1e9:.3f}B parameters, the paper's dynamics has 1.6B"
     assert (model.spatial_tokens, model.channels, model.context) == (256, 32, 192)
     assert (cfg.loader.seq_len, cfg.loader.long_seq_len) == (64, 256)
+
+
+# --------------------------------------------------------------------------- training
+
+
+def _smoke_cfg(tmp_path, *overrides):
+    return load_config("smoke", overrides=["train.steps=4", "train.ckpt_every=2", "train.eval_every=2",
+                                           "train.log_every=1", "optim.warmup_steps=1", *overrides])
+
+
+def _synthetic_batch(cfg, i):
+    from dreamer4.train.dynamics import check_lengths  # noqa: F401  (import check)
+    g = torch.Generator().manual_seed(1000 + i)
+    lc = cfg.loader
+    T = lc.long_seq_len if lc.long_every and (i + 1) % lc.long_every == 0 else lc.seq_len
+    B, nb, db = lc.batch_size, cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim
+    return {"z": torch.rand(B, T, nb, db, generator=g) * 2 - 1, "action": torch.randint(0, 17, (B, T), generator=g),
+            "action_mask": torch.rand(B, T, generator=g) > 0.2, "single_image": torch.arange(B) == B - 1}
+
+
+def _holdout(cfg):
+    sc = cfg.sampling
+    b = _synthetic_batch(cfg, 3)  # a long batch (T2 = 8 ≥ eval_context + eval_frames)
+    T = sc.eval_context + sc.eval_frames
+    return {k: (v[:, :T] if v.ndim > 1 else torch.zeros_like(v)) for k, v in b.items()}
+
+
+def test_fit_dynamics_logs_and_resumes_exactly(tmp_path):
+    import json
+    from dreamer4.train.dynamics import fit_dynamics
+    from dreamer4.train.logging import read_metrics
+    from dreamer4.train.tokenizer import BatchStream
+
+    cfg = _smoke_cfg(tmp_path)
+    full = fit_dynamics(cfg, tmp_path / "full", BatchStream(lambda i: _synthetic_batch(cfg, i)), _holdout(cfg),
+                        device=torch.device("cpu"))
+    assert full["steps"] == 4 and full["train_step_s"] > 0
+    results = json.loads((tmp_path / "full" / "results.json").read_text())
+    assert results["kind"] == "dynamics" and "rollout_mse" in results["final"]
+    train = read_metrics(tmp_path / "full" / "metrics.jsonl", "train")
+    assert [r["seq_len"] for r in train] == [4, 4, 4, 8]  # smoke: every 4th batch is long (T2 = 8)
+    assert all(set(r) >= {"loss", "dynamics", "flow", "bootstrap", "step_s"} for r in train)
+
+    crashed = {"done": False}
+
+    def flaky(i):
+        if i == 3 and not crashed["done"]:
+            crashed["done"] = True
+            raise KeyboardInterrupt  # killed after the step-2 checkpoint
+        return _synthetic_batch(cfg, i)
+
+    with pytest.raises(KeyboardInterrupt):
+        fit_dynamics(cfg, tmp_path / "resumed", BatchStream(flaky), _holdout(cfg), device=torch.device("cpu"))
+    fit_dynamics(cfg, tmp_path / "resumed", BatchStream(flaky), _holdout(cfg), device=torch.device("cpu"))
+    again = read_metrics(tmp_path / "resumed" / "metrics.jsonl", "train")
+    assert [r["step"] for r in again] == [1, 2, 3, 4]
+    assert [r["loss"] for r in again] == [r["loss"] for r in train]
+
+
+def test_long_batches_must_exceed_the_context(tmp_path):
+    from dreamer4.train.dynamics import check_lengths
+
+    with pytest.raises(ConfigError, match="long_seq_len=4 must exceed .*context=4"):
+        check_lengths(_smoke_cfg(tmp_path, "loader.long_seq_len=4"))
+    check_lengths(_smoke_cfg(tmp_path, "loader.long_seq_len=4", "loader.long_every=0"))
+
+
+def test_train_dynamics_on_a_latent_cache(tmp_path):
+    import numpy as np
+    from dreamer4.data.episodes import Episode, write_dataset
+    from dreamer4.train.dynamics import latent_file, train_dynamics
+
+    names = ("collect_wood",)
+    eps, splits = [], []
+    for i in range(4):
+        n = 12
+        eps.append(Episode(image=np.zeros((n, 8, 8, 3), np.uint8), action=np.arange(n) % 17, reward=np.zeros(n, np.float32),
+                           done=np.arange(n) == n - 1, discount=np.ones(n, np.float32), events=np.zeros((n, 1), bool),
+                           achievements=np.zeros((n, 1), np.int32), inventory=np.zeros((n, 0), np.int32),
+                           event_names=names, inventory_names=(), domain="overworld", seed=i))
+        splits.append("holdout" if i == 3 else "train")
+    ds = write_dataset(tmp_path / "data", eps, splits, identity={"synthetic": True})
+    cfg = _smoke_cfg(tmp_path)
+    for info in ds.episodes:
+        path = latent_file(tmp_path / "latents", info.file)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rng = np.random.default_rng(info.seed)
+        np.save(path, rng.uniform(-1, 1, (info.frames, 8, 8)).astype(np.float32))
+    record = train_dynamics(cfg, tmp_path / "run", tmp_path / "latents", tmp_path / "data")
+    assert record["steps"] == 4 and np.isfinite(record["final"]["holdout_loss"])

@@ -170,6 +170,6 @@ def test_streaming_api_matches_generate():
     ref = s.generate(3, actions=torch.tensor([[0, 4, 5]]), generator=gen(9))["z"]
     g = gen(9)
     s.reset(1, generator=g)
-    frames = [s.step(None, g), s.step(4, g), s.step(torch.tensor([5]), g)]
+    frames = [s.step(0, g), s.step(4, g), s.step(torch.tensor([5]), g)]
     torch.testing.assert_close(torch.cat(frames, 1), ref)
     assert s.frames == 3

@@ -1,6 +1,8 @@
 """Tasks, milestones and the prompt ladder: names against Crafter, counts against its recipes,
 ladder transitions against hand-written trajectories."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from crafter import constants
@@ -95,7 +97,8 @@ def test_milestone_steps_from_dicts_and_arrays():
 
 def test_ladder_counts_fit_crafter_recipes():
     wood = constants.place["table"]["uses"]["wood"]
-    pick_wood = {p: constants.make[f"{p}_pickaxe"]["uses"]["wood"] for p in ("wood", "stone", "iron")}
+    pick_wood = {p: constants.make[f"{p}_pickaxe"]["uses"]["wood"]
+                 for p in ("wood", "stone", "iron")}
     cap = {k: v["max"] for k, v in constants.items.items()}
     r = PROMPT_LADDER
     tables = sum(1 for x in r if x.task == "place_table")
@@ -200,3 +203,18 @@ def test_finite_ladder_finishes_and_validates():
         PromptLadder([Rung("craft_planks", None, 1, ())])
     with pytest.raises(ValueError, match="at least one rung"):
         PromptLadder([])
+
+
+def test_docs_tables_match_the_data():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "tasks.md").read_text()
+    for t in TASKS:
+        if t.paper_index:
+            cell = f"`{t.achievement}`" if t.achievement else "— (no counterpart)"
+            assert f"| {t.paper_index} | `{t.name}` | {cell} |" in doc, t
+    for i, a in enumerate(AGENT_TASKS):
+        assert f"| {i} | `{a}` |" in doc, a
+    for k, r in enumerate(PROMPT_LADDER):
+        assert f"| C{k} | `{r.task}` |" in doc, r
+    for m in MILESTONES:
+        cell = f"`{m.achievement}` ≥ 1" if m.mapped else "n/a (unmapped)"
+        assert f"| {m.name} | {cell} |" in doc, m

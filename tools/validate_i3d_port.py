@@ -220,7 +220,10 @@ def _markdown(r: dict) -> str:
         "",
         f"Reference env: jax {v['jax']}, jaxlib {v['jaxlib']}, flax {v['flax']}, numpy {v['numpy']}, "
         f"python {r['jax_env']['python']} ({r['jax_env']['jax_backend']}); "
-        f"{r['jax_env']['seconds_per_clip']:.2f} s/clip after compile.",
+        f"{r['jax_env']['seconds_per_clip']:.2f} s/clip after compile. With this flax the stored batch-norm "
+        f"statistics, shaped {r['jax_env']['batch_stats_reshape']}, are reshaped to (C,) before `apply` "
+        "(values unchanged): current flax `expand_dims`es (C,)-shaped statistics, so the original shape "
+        "would broadcast into extra axes.",
         f"Port env: torch {te['torch']}, numpy {te['numpy']}, python {te['python']}, {te['threads']} threads; "
         f"{te['seconds_per_clip']:.2f} s/clip. Machine: {r['machine']['cpu']}. Date {r['date']}.",
         f"Weights sha256 `{r['weights_sha256']}`; extractor id `{r['extractor_id']}`.",

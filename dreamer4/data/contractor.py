@@ -57,22 +57,17 @@ _NOISE_ACTIONS = tuple(i for i, name in enumerate(ACTIONS) if name != "sleep")
 INF = float("inf")
 _HERE = -1  # `_navigate` result: already standing on a goal cell
 
-# Milestone ladder and the achievement that marks each rung.
-try:  # the env engineer's task table, when present
-    from dreamer4.envs.tasks import MILESTONES as _TASK_MILESTONES
-except ImportError:  # pragma: no cover - depends on the tree state
-    _TASK_MILESTONES = None
+# The contractor's ladder and the achievement that marks each rung. `dreamer4.envs.tasks`
+# holds the paper's 12 milestone items; Crafter's iron pickaxe also needs coal, which is no
+# paper item, so the ladder here is Crafter's own (every mapped paper item is a rung of it;
+# `contractor_eval` labels the rungs with their paper names).
 _LADDER = {
     "wood": "collect_wood", "place_table": "place_table", "wood_pickaxe": "make_wood_pickaxe",
     "stone": "collect_stone", "stone_pickaxe": "make_stone_pickaxe", "coal": "collect_coal",
     "iron": "collect_iron", "place_furnace": "place_furnace",
     "iron_pickaxe": "make_iron_pickaxe", "diamond": "collect_diamond",
 }
-if _TASK_MILESTONES is not None:
-    MILESTONES: tuple[str, ...] = tuple(_TASK_MILESTONES)
-    assert set(MILESTONES) == set(_LADDER), f"tasks.MILESTONES changed: {MILESTONES}"
-else:
-    MILESTONES = tuple(_LADDER)
+MILESTONES: tuple[str, ...] = tuple(_LADDER)
 ACHIEVEMENT = dict(_LADDER)  # milestone → Crafter achievement
 
 # Collectable material → (inventory item, milestone fired by collecting it).

@@ -15,8 +15,9 @@ Determinism. Stock Crafter with a fixed seed is not reproducible:
       rendering an extra frame changes the future of the game. Fix: the grain of the frame
       shown after step t draws from its own `RandomState([world_seed, t])`; rendering is a
       pure function of (state, seed, step) and never touches the world RNG.
-Everything else in Crafter iterates lists or insertion-ordered dicts. Neither fix patches a
-crafter global: both live in subclasses used only by `CrafterEnv` instances.
+`World.nearby` also returns an id()-ordered set (unused for ordering by Crafter; ours returns
+creation order for planners). Everything else iterates lists or insertion-ordered dicts. No
+fix patches a crafter global: all live in subclasses used only by `CrafterEnv` instances.
 
 Seeds. `world_seed(seed) = hash((seed, 1)) % (2**31 - 1)` is Crafter's own formula for the
 first episode of `crafter.Env(seed=seed)` (a hash of an int tuple, which PYTHONHASHSEED does not
@@ -27,16 +28,17 @@ salt), so the overworld of `CrafterEnv(s)` is the world stock Crafter generates 
 Domains. `overworld` = stock textures and world generation. `nether` = every texture recoloured
 procedurally at load time (`NETHER_PALETTE`, no binary assets) and, with `worldgen_shift`, world
 generation shifted toward stone, lava and tunnels (`NETHER_WORLDGEN`: more mountain area, lava
-lakes, less water and grassland, denser trees so wood stays reachable). Actions, recipes and
-creature rules are untouched. With `worldgen_shift=False` a nether env simulates exactly the
-overworld of the same seed; only the pixels differ.
+lakes, less water and grassland, denser trees so wood stays reachable, at least 3 diamonds).
+Actions, recipes and creature rules are untouched. With `worldgen_shift=False` a nether env
+simulates exactly the overworld of the same seed; only the pixels differ.
 
 Speed. Rendering dominates a stock step (~65%). `_FastLocalView` draws the terrain by one
 gather from a per-size texture atlas and only the objects inside the view, and `_CachedItemView`
-memoizes the inventory strip; both are byte-identical to Crafter's views (tested), so a step
-costs less than a stock one. World generation (~0.5-1 s, OpenSimplex in pure Python) is
-unchanged: `generate_world` is a parameterized copy of `crafter.worldgen.generate_world` that
-reproduces it exactly with `OVERWORLD_WORLDGEN` (tested).
+memoizes the inventory strip; both are byte-identical to Crafter's views (tested). `step` is
+stock's, line for line, with the per-object distance test in Python ints (tested against stock
+`crafter.Env.step`). A step costs ~0.4-0.6x a stock one. World generation (~1 s, pure-Python
+OpenSimplex) is unchanged: `generate_world` is a parameterized copy of
+`crafter.worldgen.generate_world` that reproduces it exactly with `OVERWORLD_WORLDGEN` (tested).
 
 Array layout: Crafter draws in (X, Y, C) and transposes to (H, W, C) at the end of `render`.
 """
@@ -82,9 +84,6 @@ class _OrderedSet(dict):
 
     def remove(self, item):
         del self[item]
-
-    def __iter__(self):
-        return iter(self.keys())
 
 
 class _DeterministicWorld(engine.World):
@@ -283,7 +282,7 @@ NETHER_PALETTE: dict[str, Recolour] = {
     "sand": Recolour(hue=25, sat=0.6, val=0.4),  # soul sand
     "path": Recolour(hue=35, sat=0.15, val=0.95),  # ash floor, lighter than blackstone
     "stone": _BLACKSTONE,
-    "coal": dataclasses.replace(_BLACKSTONE, val=0.7, grey_only=True),  # lighter: black speckles show
+    "coal": dataclasses.replace(_BLACKSTONE, val=0.7, grey_only=True),  # black specks show
     "iron": dataclasses.replace(_BLACKSTONE, grey_only=True),
     "diamond": dataclasses.replace(_BLACKSTONE, grey_only=True),
     "water": Recolour(hue=285, sat=0.8, val=0.8),  # violet fluid, unlike lava

@@ -39,7 +39,7 @@ class Task:
 
 
 TASKS: tuple[Task, ...] = (
-    Task("mine_log", "collect_wood", 1, "a tree gives wood"),
+    Task("mine_log", "collect_wood", 1, "a tree gives 1 wood and turns into grass"),
     Task("mine_cobblestone", "collect_stone", 2),
     Task("mine_iron_ore", "collect_iron", 3),
     Task("mine_coal", "collect_coal", 4),
@@ -99,7 +99,7 @@ def task_reward(events: Iterable[str], task: str) -> float:
 
 
 def task_rewards(events: np.ndarray, event_names: Sequence[str]) -> np.ndarray:
-    """(N, E) bool event matrix (episode file layout) → (N, K) float32 rewards, K = AGENT_TASKS."""
+    """(N, E) bool events (episode file layout) → (N, K) float32 rewards, K = AGENT_TASKS."""
     events = np.asarray(events, bool)
     assert events.ndim == 2 and events.shape[1] == len(event_names), (
         f"events {events.shape} vs {len(event_names)} names")

@@ -1,0 +1,114 @@
+"""I3D feature-extraction speed (clips/s, 16×224×224) and the bf16-vs-fp32 FVD check (DESIGN.md §8).
+
+FVD dominates the evaluation cost of the cascade (13 rows × N clips), so this measures the
+extractor as the FVD code runs it (`I3DFeatures`: preprocess 64×64 uint8 → 224, network, logits):
+fp32 and bf16, eager at batch 1/4/8, and `torch.compile` (inductor, frozen weights) at batch 4.
+Compilation happens in the untimed warm-up round; rounds are few because a batch-8 fp32 round
+takes ~20 s on 2 cores.
+
+`test_bf16_fvd_close_to_fp32` embeds Crafter clips (random-action episodes, 64×64) with both
+precisions and compares FVD between a reference set and a degraded "generated" set; it records
+the result to results/metrics/i3d_bf16_fvd.json.
+
+Run: `make bench`, or `.venv/bin/python -m pytest benchmarks/test_bench_i3d.py --benchmark-only
+--benchmark-json results/metrics/i3d_bench_raw.json` (≈ 15 minutes on 2 busy cores).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from dreamer4.io import atomic_write_json
+from dreamer4.metrics.fvd import FVDStats, I3DFeatures, Precision, fvd_from_stats
+
+FVD_N = 32  # clips per set for the bf16 check (FVD at this N is biased, but both precisions share the bias)
+BF16_FVD_RTOL = 0.02
+
+
+def _clips(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, 16, 64, 64, 3), dtype=np.uint8)
+
+
+_EXTRACTORS: dict[tuple, I3DFeatures] = {}
+
+
+def _extractor(precision: Precision, batch: int, compile: bool) -> I3DFeatures:
+    key = (precision, batch, compile)
+    if key not in _EXTRACTORS:
+        _EXTRACTORS[key] = I3DFeatures(batch_size=batch, precision=precision, compile=compile)
+    return _EXTRACTORS[key]
+
+
+CASES = [(p, b, False) for p in Precision for b in (1, 4, 8)] + [(p, 4, True) for p in Precision]
+
+
+@pytest.mark.parametrize("precision,batch,compiled", CASES,
+                         ids=[f"{p.value}-b{b}{'-compiled' if c else ''}" for p, b, c in CASES])
+def test_i3d_clips_per_second(benchmark, precision, batch, compiled):
+    ext = _extractor(precision, batch, compiled)
+    clips = _clips(batch, 0)
+    t0 = time.perf_counter()
+    ext(clips)  # warm-up (and compilation) outside the timed rounds
+    warmup_s = time.perf_counter() - t0
+    feats = benchmark.pedantic(ext, args=(clips,), rounds=2, iterations=1)
+    assert feats.shape == (batch, 400) and np.isfinite(feats).all()
+    benchmark.extra_info.update(clips=batch, precision=precision.value, compiled=compiled,
+                                threads=torch.get_num_threads(), warmup_s=warmup_s,
+                                load_avg_1min=os.getloadavg()[0])
+
+
+def _crafter_clips(n: int, seed: int) -> np.ndarray:
+    """n clips of 16 consecutive 64×64 frames from random-action Crafter episodes."""
+    import crafter
+
+    rng = np.random.default_rng(seed)
+    env = crafter.Env(size=64, seed=seed)
+    frames = [env.reset()]
+    while len(frames) < 16 * n:
+        obs, _, done, _ = env.step(int(rng.integers(env.action_space.n)))
+        frames.append(env.reset() if done else obs)
+    return np.stack(frames).reshape(n, 16, 64, 64, 3)
+
+
+def test_bf16_fvd_close_to_fp32(benchmark):
+    ref = _crafter_clips(FVD_N, seed=1)
+    gen = _crafter_clips(FVD_N, seed=2)
+    # "generated": other episodes, with noise and a one-pixel smear like a blurry world model
+    noise = np.random.default_rng(3).normal(0, 12, gen.shape)
+    gen = np.clip(0.5 * gen + 0.5 * np.roll(gen, 1, axis=3) + noise, 0, 255).astype(np.uint8)
+
+    def run():
+        out = {}
+        for p in Precision:
+            ext = _extractor(p, 4, False)
+            fr, fg = ext(ref), ext(gen)
+            r = fvd_from_stats(FVDStats.from_features(fg, ext.extractor_id), FVDStats.from_features(fr, ext.extractor_id))
+            out[p.value] = {"fvd": r.fvd, "n_gen": r.n_gen, "n_ref": r.n_ref, "extractor_id": r.extractor_id,
+                            "features_ref": fr, "features_gen": fg}
+        return out
+
+    out = benchmark.pedantic(run, rounds=1, iterations=1)
+    f32, b16 = out["fp32"], out["bf16"]
+    feat_err = [np.abs(b16[k] - f32[k]).max(axis=1) / np.abs(f32[k]).max(axis=1) for k in ("features_ref", "features_gen")]
+    # FVD of the same set against itself across precisions: how far bf16 features sit from fp32 ones
+    s32 = FVDStats.from_features(f32["features_ref"], "x")
+    s16 = FVDStats.from_features(b16["features_ref"], "x")
+    cross = fvd_from_stats(s16, s32).fvd
+    rel = abs(b16["fvd"] - f32["fvd"]) / f32["fvd"]
+    result = {
+        "n_per_set": FVD_N, "fvd_fp32": f32["fvd"], "fvd_bf16": b16["fvd"], "fvd_rel_err": rel,
+        "fvd_ref_bf16_vs_ref_fp32": cross,
+        "feature_rel_err_max": float(max(e.max() for e in feat_err)),
+        "feature_rel_err_median": float(np.median(np.concatenate(feat_err))),
+        "feature_rel_err_definition": "per clip max|bf16 - fp32| / max|fp32| over 400 logits",
+        "clips": "random-action crafter.Env(size=64) episodes, ref seed 1, gen seed 2 + 1-px smear + N(0, 12) noise",
+        "threads": torch.get_num_threads(), "date": time.strftime("%Y-%m-%d"),
+    }
+    atomic_write_json(os.path.join(os.path.dirname(__file__), "..", "results", "metrics", "i3d_bf16_fvd.json"), result)
+    benchmark.extra_info.update({k: v for k, v in result.items() if isinstance(v, (int, float))})
+    assert rel < BF16_FVD_RTOL, result
