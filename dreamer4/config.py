@@ -129,7 +129,9 @@ class TokenizerConfig:
 
     image_size: int = 64  # frame width in pixels (= height unless image_height is set)
     image_height: int | None = None  # height of non-square frames (paper: 360); None = square
-    pad_height: int = 0  # zero rows added below each frame before patchifying (paper: 24 → 384)
+    # Zero (rows, cols) added below / right of each frame before patchifying, cropped after
+    # decoding (paper: (24, 0) pads 360×640 to 384×640). Lets `patch` follow the content's grid.
+    pad: tuple[int, int] = (0, 0)
     patch: int = 8
     num_latents: int = 32  # N_b
     bottleneck_dim: int = 16  # D_b
@@ -146,10 +148,11 @@ class TokenizerConfig:
     eval_clips: int = 32  # fixed holdout clips of seq_len frames for the periodic PSNR/SSIM
 
     def __post_init__(self):
-        height = (self.image_height or self.image_size) + self.pad_height
-        if height % self.patch or self.image_size % self.patch:
-            raise ConfigError(f"tokenizer.patch={self.patch} must divide the padded frame "
-                              f"{height}×{self.image_size} (image_height + pad_height × image_size)")
+        height = (self.image_height or self.image_size) + self.pad[0]
+        width = self.image_size + self.pad[1]
+        if height % self.patch or width % self.patch or min(self.pad) < 0:
+            raise ConfigError(f"tokenizer.patch={self.patch} must divide the padded frame {height}×{width} "
+                              f"(image_height + pad[0] × image_size + pad[1]; pad ≥ 0)")
         if not 0.0 <= self.mask_prob_max < 1.0:
             raise ConfigError(f"tokenizer.mask_prob_max={self.mask_prob_max} must lie in [0, 1)")
         if not 0.0 < self.loss_rms_rate <= 1.0:

@@ -28,8 +28,9 @@ weights them 1 and `lpips_weight` (`dreamer4.train.loop.RunningRMS`, `weighted_s
 
 Pixels enter as uint8 (or float in [0, 1]), are scaled to [-1, 1] for the network, and
 `decode` returns float frames in [0, 1] (unclamped; `to_uint8` rounds and clamps).
-Non-square frames (the paper's 360×640) are zero-padded at the bottom by `pad_height` rows
-before patchifying and cropped after decoding.
+Frames are zero-padded by `pad` = (rows below, cols right) before patchifying and cropped
+after decoding: the paper pads 360×640 to 384×640; on Crafter 64×64, whose 9×9 tile grid has
+a 7-pixel unit starting at pixel 0, patch 7 with pad (6, 6) makes every patch one tile.
 """
 
 from __future__ import annotations
@@ -72,10 +73,10 @@ class Tokenizer(nn.Module):
         p = cfg.patch
         self.height = cfg.image_height if cfg.image_height is not None else cfg.image_size
         self.width = cfg.image_size
-        padded = self.height + cfg.pad_height
-        if padded % p or self.width % p:
-            raise ValueError(f"patch={p} must divide the padded frame {padded}×{self.width}")
-        self.grid = (padded // p, self.width // p)
+        ph, pw = self.height + cfg.pad[0], self.width + cfg.pad[1]
+        if ph % p or pw % p:
+            raise ValueError(f"patch={p} must divide the padded frame {ph}×{pw}")
+        self.grid = (ph // p, pw // p)
         self.num_patches = self.grid[0] * self.grid[1]
         self.num_latents, self.bottleneck_dim = cfg.num_latents, cfg.bottleneck_dim
         patch_dim = p * p * 3
@@ -110,9 +111,9 @@ class Tokenizer(nn.Module):
         """(B, T, h, W, 3) in [0, 1] → (B, T, P, p·p·3) in [-1, 1], zero-padded to the grid."""
         B, T, h, W, C = x.shape
         assert (h, W, C) == (self.height, self.width, 3), f"expected frames ({self.height}, {self.width}, 3), got {x.shape}"
+        if any(self.cfg.pad):  # black below / right (channels-last: pad W, then H)
+            x = torch.nn.functional.pad(x, (0, 0, 0, self.cfg.pad[1], 0, self.cfg.pad[0]))
         x = x * 2.0 - 1.0
-        if self.cfg.pad_height:
-            x = torch.nn.functional.pad(x, (0, 0, 0, 0, 0, self.cfg.pad_height))
         (gh, gw), p = self.grid, self.cfg.patch
         x = x.reshape(B, T, gh, p, gw, p, C).permute(0, 1, 2, 4, 3, 5, 6)
         return x.reshape(B, T, gh * gw, p * p * C)
@@ -122,7 +123,7 @@ class Tokenizer(nn.Module):
         B, T = patches.shape[:2]
         (gh, gw), p = self.grid, self.cfg.patch
         x = patches.reshape(B, T, gh, gw, p, p, 3).permute(0, 1, 2, 4, 3, 5, 6)
-        x = x.reshape(B, T, gh * p, gw * p, 3)[:, :, : self.height]
+        x = x.reshape(B, T, gh * p, gw * p, 3)[:, :, : self.height, : self.width]
         return x * 0.5 + 0.5
 
     # ----------------------------------------------------------------------- encoder

@@ -281,6 +281,18 @@ def test_cache_prefill_chunks_equal_full(mode):
     torch.testing.assert_close(torch.cat(outs, 1), full, rtol=1e-4, atol=1e-5)
 
 
+def test_cache_streaming_bf16_autocast():
+    """The cache also streams under bf16 autocast (K/V stored in bf16), close to the full pass."""
+    model = make("every2-time", kv_heads=2, softcap=2.0)
+    x = torch.randn(1, 5, 6, W)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        full = model(x, encoder_layout())
+        cache = model.init_cache(1)
+        outs = [model(x[:, t : t + 1], encoder_layout(), cache=cache, write=True) for t in range(5)]
+    assert cache.stored(1)[0].dtype == torch.bfloat16
+    torch.testing.assert_close(torch.cat(outs, 1), full, rtol=0, atol=5e-2)
+
+
 def test_cache_keeps_only_temporal_layers_and_window():
     model = make("every2-time", kv_heads=1, context=4)
     cache = model.init_cache(3)
@@ -320,6 +332,8 @@ def test_cache_errors():
             model(torch.randn(2, 1, 6, W), encoder_layout(), cache=cache)
         with pytest.raises(ValueError, match="needs a cache"):
             model(torch.randn(2, 1, 4, W), write=True)
+        with pytest.raises(ValueError, match="one precision"), torch.autocast("cpu", dtype=torch.bfloat16):
+            model(torch.randn(2, 1, 4, W), cache=cache)
         with pytest.raises(ValueError, match="not made by this model"):
             model(torch.randn(2, 1, 4, W), cache=make("every4-dense").init_cache(2))
 

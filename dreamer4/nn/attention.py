@@ -312,6 +312,9 @@ class KVCache:
         out = []
         for store, new in ((self._k, k), (self._v, v)):
             buf = store.get(layer)
+            if buf is not None and buf.dtype != new.dtype:
+                raise ValueError(f"cache holds {buf.dtype} K/V but this pass makes {new.dtype}: "
+                                 "stream a cache under one precision (autocast on or off throughout)")
             if buf is None or buf.shape[dim] < n + T:
                 shape = list(new.permute(order).shape)
                 shape[dim] = max(self.context - 1, n + T)
@@ -321,7 +324,10 @@ class KVCache:
                 store[layer] = buf = grown
             buf.narrow(dim, n, T).copy_(new.permute(order))
             view = buf.narrow(dim, 0, n + T)
-            out.append(view.reshape(B, Hkv, (n + T) * S, hd) if kind == "dense" else view.reshape(B * S, Hkv, n + T, hd))
+            if kind == "dense":
+                out.append(view.reshape(B, Hkv, (n + T) * S, hd))
+            else:
+                out.append(view.reshape(B * S, Hkv, n + T, hd))
         return out[0], out[1]
 
     def commit(self) -> None:

@@ -178,15 +178,19 @@ class Transformer(nn.Module):
         return self._memo[key]
 
     def _rope(self, kind, layout, times):
-        if kind == "space":  # positions within the frame only: static per layout
+        device = times.device
+        key = ("freqs", kind, layout, str(device))
+        if key not in self._memo:  # frequencies and grid positions: static per layout and device
+            self._memo[key] = (self._freqs[kind].to(device), layout.grid_positions(device))
+        freqs, grid = self._memo[key]
+        if kind == "space":  # positions within the frame only: the table is static too
             if not layout.has_grid:
                 return None
-            key = ("rope", kind, layout, str(times.device))
+            key = ("rope", kind, layout, str(device))
             if key not in self._memo:
-                self._memo[key] = rope_cos_sin(times[:1] * 0, layout.grid_positions(times.device),
-                                               self._freqs[kind].to(times.device))
+                self._memo[key] = rope_cos_sin(times[:1] * 0, grid, freqs)
             return self._memo[key]
-        return rope_cos_sin(times, layout.grid_positions(times.device), self._freqs[kind].to(times.device))
+        return rope_cos_sin(times, grid, freqs)
 
     # ----------------------------------------------------------------------- cache
 

@@ -1,0 +1,100 @@
+"""Dynamics speed benchmarks (pytest-benchmark): interactive frames, train steps, and the speed
+ratios the design asks for, all measured in this process (DESIGN §8: compare ratios, not absolutes).
+
+Run: `make bench` (or `.venv/bin/python -m pytest -q benchmarks/test_bench_dynamics.py --benchmark-only`).
+Profile: `DREAMER4_BENCH_PROFILE` (default `small`). Threads: `DREAMER4_BENCH_THREADS` (default 1,
+which is more stable than 2 on a shared 2-core machine).
+
+Goals checked here (dynamics only — the tokenizer decoder's cost is reported, not asserted):
+- FPS(K=4) / FPS(K=64) ≥ 10 without decode; the decode-included ratio is in `extra_info`.
+- the KV cache ≥ 3× faster per frame than recomputing a 32-frame window.
+"""
+
+import os
+
+import pytest
+import torch
+
+from dreamer4.config import load_config
+from dreamer4.dynamics import DynamicsModel
+from dreamer4.metrics.speed import (
+    cached_frame_seconds,
+    dynamics_train_step,
+    interactive_fps,
+    recompute_frame_seconds,
+)
+from dreamer4.sampling import InteractiveSampler, StreamDecoder
+from dreamer4.tokenizer import Tokenizer
+
+PROFILE = os.environ.get("DREAMER4_BENCH_PROFILE", "small")
+THREADS = int(os.environ.get("DREAMER4_BENCH_THREADS", "1"))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.set_num_threads(THREADS)
+    cfg = load_config(PROFILE)
+    torch.manual_seed(0)
+    model = DynamicsModel.from_config(cfg).eval()
+    decoder = StreamDecoder(Tokenizer(cfg.tokenizer).eval())
+    return cfg, model, decoder
+
+
+def _frame_bench(benchmark, setup, steps, decode=True):
+    cfg, model, decoder = setup
+    sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=decoder, steps=steps)
+    g = torch.Generator().manual_seed(0)
+    sampler.reset(1, generator=g)
+    for _ in range(model.context):  # fill the window: steady state of the sliding cache
+        sampler.step(0, g)
+
+    def frame():
+        z = sampler.step(3, g)
+        if decode:
+            decoder(z)
+
+    benchmark.pedantic(frame, rounds=8 if steps <= 4 else 3, warmup_rounds=1, iterations=1)
+    benchmark.extra_info.update(profile=PROFILE, steps=steps, decode=decode, threads=THREADS,
+                                params=model.num_params())
+
+
+@pytest.mark.parametrize("steps", [4, 64])
+def test_interactive_frame(benchmark, setup, steps):
+    """One interactive frame at batch 1: K passes + cache write + decode to pixels."""
+    _frame_bench(benchmark, setup, steps)
+
+
+def test_train_step(benchmark, setup):
+    """One optimizer step of the dynamics objective at the profile's batch."""
+    cfg = setup[0]
+    step = dynamics_train_step(cfg)
+    step()
+    benchmark.pedantic(step, rounds=3, warmup_rounds=1, iterations=1)
+    benchmark.extra_info.update(profile=PROFILE, batch=[cfg.loader.batch_size, cfg.loader.seq_len],
+                                precision=cfg.train.precision, threads=THREADS)
+
+
+def test_fps_ratio_k4_vs_k64(benchmark, setup):
+    cfg, model, decoder = setup
+    out = {}
+    for steps in (4, 64):
+        sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=decoder, steps=steps)
+        frames = 12 if steps == 4 else 4
+        out[steps] = {"decode": interactive_fps(sampler, frames=frames, warmup=model.context)["fps"],
+                      "no_decode": interactive_fps(sampler, frames=frames, warmup=model.context, decode=False)["fps"]}
+    ratio = out[4]["no_decode"] / out[64]["no_decode"]
+    benchmark.extra_info.update(fps=out, ratio_no_decode=ratio, ratio_with_decode=out[4]["decode"] / out[64]["decode"])
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)
+    assert ratio >= 10, f"FPS(K=4)/FPS(K=64) = {ratio:.1f} < 10 (dynamics only): {out}"
+
+
+def test_cache_speedup_at_context_32(benchmark, setup):
+    cfg = load_config(PROFILE, overrides=["dynamics.transformer.context=32"])
+    torch.manual_seed(0)
+    model = DynamicsModel.from_config(cfg).eval()
+    sampler = InteractiveSampler(model, cfg.objective, cfg.sampling)
+    cached = cached_frame_seconds(sampler, 32, repeats=5)["frame_s_median"]
+    recompute = recompute_frame_seconds(sampler, 32, repeats=3)["frame_s_median"]
+    benchmark.extra_info.update(cached_s=cached, recompute_s=recompute, speedup=recompute / cached)
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)
+    assert recompute / cached >= 3, f"cache speed-up {recompute / cached:.1f}× < 3× at context 32"
