@@ -62,6 +62,44 @@ def test_i3d_clips_per_second(benchmark, precision, batch, compiled):
                                 load_avg_1min=os.getloadavg()[0])
 
 
+def test_speed_table_same_process(benchmark):
+    """fp32 vs bf16 (eager, batch 1/4/8; compiled, batch 4), rounds interleaved so that load drift on
+    a shared machine hits both precisions alike; records results/metrics/i3d_speed.json."""
+    rounds, rows = 3, []
+
+    def run():
+        for batch, compiled in ((1, False), (4, False), (8, False), (4, True)):
+            exts = {p: _extractor(p, batch, compiled) for p in Precision}
+            clips = _clips(batch, 0)
+            warm = {}
+            for p, e in exts.items():
+                t0 = time.perf_counter()
+                e(clips)
+                warm[p] = time.perf_counter() - t0
+            times = {p: [] for p in Precision}
+            for _ in range(rounds):
+                for p, e in exts.items():
+                    t0 = time.perf_counter()
+                    e(clips)
+                    times[p].append(time.perf_counter() - t0)
+            for p in Precision:
+                med = float(np.median(times[p]))
+                rows.append({"precision": p.value, "batch": batch, "compiled": compiled, "clips_per_s": batch / med,
+                             "median_batch_s": med, "warmup_s": warm[p], "load_avg_1min": os.getloadavg()[0]})
+
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    out = {"rows": rows, "rounds": rounds, "clip": "16x64x64x3 uint8 -> preprocess -> 16x224x224x3",
+           "threads": torch.get_num_threads(), "torch": torch.__version__, "cpu": _cpu_model(),
+           "date": time.strftime("%Y-%m-%d")}
+    atomic_write_json(os.path.join(os.path.dirname(__file__), "..", "results", "metrics", "i3d_speed.json"), out)
+    assert all(r["clips_per_s"] > 0 for r in rows)
+
+
+def _cpu_model() -> str:
+    with open("/proc/cpuinfo") as f:
+        return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "unknown")
+
+
 def _crafter_clips(n: int, seed: int) -> np.ndarray:
     """n clips of 16 consecutive 64×64 frames from random-action Crafter episodes."""
     import crafter

@@ -45,6 +45,13 @@ def _cmd_train_tokenizer(args):
     train_tokenizer(_config(args), run_dir=args.run_dir, data_dir=args.data)
 
 
+def _cmd_train_dynamics(args):
+    from dreamer4.train.dynamics import train_dynamics
+
+    train_dynamics(_config(args), run_dir=args.run_dir, latents_dir=args.latents,
+                   data_dir=args.data, init_from=args.init_from)
+
+
 def _cmd_encode(args):
     from dreamer4.train.encode import encode_dataset
 
@@ -79,6 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--run-dir", default=None)
     t.add_argument("--data", default=None)
     t.set_defaults(func=_cmd_train_tokenizer)
+
+    t = train.add_parser("dynamics", help="train the interactive dynamics model (resumable)")
+    _add_common(t)
+    t.add_argument("--run-dir", default=None, help="default: runs/<profile>/dynamics")
+    t.add_argument("--latents", default=None, help="latent cache from `dreamer4 encode`")
+    t.add_argument("--data", default=None, help="dataset folder (actions, splits)")
+    t.add_argument("--init-from", default=None, help="checkpoint to start from (long-only finetuning)")
+    t.set_defaults(func=_cmd_train_dynamics)
 
     enc = sub.add_parser("encode", help="cache a dataset's tokenizer latents")
     _add_common(enc)

@@ -1,7 +1,5 @@
 """Dynamics model: token layout, action encoding, agent isolation, single images, sizes."""
 
-import dataclasses
-
 import pytest
 import torch
 
@@ -240,7 +238,6 @@ def _smoke_cfg(tmp_path, *overrides):
 
 
 def _synthetic_batch(cfg, i):
-    from dreamer4.train.dynamics import check_lengths  # noqa: F401  (import check)
     g = torch.Generator().manual_seed(1000 + i)
     lc = cfg.loader
     T = lc.long_seq_len if lc.long_every and (i + 1) % lc.long_every == 0 else lc.seq_len
