@@ -11,7 +11,8 @@ precisions and compares FVD between a reference set and a degraded "generated" s
 the result to results/metrics/i3d_bf16_fvd.json.
 
 Run: `make bench`, or `.venv/bin/python -m pytest benchmarks/test_bench_i3d.py --benchmark-only
---benchmark-json results/metrics/i3d_bench_raw.json` (≈ 15 minutes on 2 busy cores).
+--benchmark-json /tmp/i3d_bench.json` (≈ 15–25 minutes on 2 busy cores; compiled cases compile
+in their warm-up).
 """
 
 from __future__ import annotations

@@ -58,6 +58,65 @@ def _cmd_encode(args):
     encode_dataset(_config(args), run_dir=args.run_dir, data_dir=args.data, out=args.out)
 
 
+def _spec_file(path: str) -> str:
+    """A spec path as given, else relative to the repository (so `ablations/...` works anywhere)."""
+    from pathlib import Path
+
+    from dreamer4.config import REPO_ROOT
+
+    return path if Path(path).exists() or Path(path).is_absolute() else str(REPO_ROOT / path)
+
+
+def _add_spec_common(p: argparse.ArgumentParser, positional_spec: bool = False) -> None:
+    if positional_spec:
+        p.add_argument("spec", help="spec file, e.g. ablations/cascade.yaml")
+    else:
+        p.add_argument("--spec", default="ablations/cascade.yaml", help="spec file (default: %(default)s)")
+    p.add_argument("--profile", default="small", choices=PROFILES)
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="dotted overrides of the profile config, applied before the spec")
+
+
+def _cmd_spec_show(args):
+    from dreamer4.experiments.spec import format_rows, load_spec, resolve
+
+    spec = load_spec(_spec_file(args.spec))
+    print(format_rows(spec, resolve(spec, args.profile, args.overrides), args.profile), end="")
+
+
+def _load_measure(ref: str | None):
+    from dreamer4.experiments.cascade import DEFAULT_MEASURE
+
+    if ref is None:
+        return DEFAULT_MEASURE
+    import importlib
+
+    module, _, name = ref.partition(":")
+    if not name:
+        raise ConfigError(f"--measure {ref!r} must look like package.module:function")
+    return getattr(importlib.import_module(module), name)
+
+
+def _cmd_cascade_run(args):
+    from dreamer4.experiments.cascade import run_cascade
+
+    rows = [r for item in args.rows for r in item.split(",") if r] if args.rows else None
+    try:
+        run_cascade(args.profile, _spec_file(args.spec), rows, _load_measure(args.measure),
+                    overrides=args.overrides, results_root=args.results)
+    except NotImplementedError as e:
+        print(f"dreamer4: {e}", file=sys.stderr)
+        raise SystemExit(3) from None
+
+
+def _cmd_cascade_table(args):
+    from dreamer4.report.tables import write_tables
+
+    paths = write_tables(_spec_file(args.spec), args.profile, args.results, args.overrides)
+    print(paths["md"].read_text(), end="")
+    print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dreamer4", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -101,6 +160,24 @@ def build_parser() -> argparse.ArgumentParser:
     enc.add_argument("--data", default=None)
     enc.add_argument("--out", default=None)
     enc.set_defaults(func=_cmd_encode)
+
+    spec = sub.add_parser("spec", help="declarative experiment specs").add_subparsers(dest="sub", required=True)
+    s = spec.add_parser("show", help="resolve a spec at a profile and print each row's diff to its parent")
+    _add_spec_common(s, positional_spec=True)
+    s.set_defaults(func=_cmd_spec_show)
+
+    cas = sub.add_parser("cascade", help="run a spec row by row; tables").add_subparsers(dest="sub", required=True)
+    r = cas.add_parser("run", help="measure every row without a current result (resumable)")
+    _add_spec_common(r)
+    r.add_argument("--rows", action="append", metavar="ID[,ID...]", help="only these rows (repeatable)")
+    r.add_argument("--results", default="results", help="results root (default: %(default)s)")
+    r.add_argument("--measure", default=None, metavar="MODULE:FUNC",
+                   help="measure implementation (default: dreamer4.experiments.cascade.DEFAULT_MEASURE)")
+    r.set_defaults(func=_cmd_cascade_run)
+    tb = cas.add_parser("table", help="write table.{md,csv,tex} and claims.md from the result files")
+    _add_spec_common(tb)
+    tb.add_argument("--results", default="results", help="results root (default: %(default)s)")
+    tb.set_defaults(func=_cmd_cascade_table)
     return parser
 
 

@@ -252,6 +252,100 @@ class TrainConfig:
 
 
 @dataclass
+class AgentConfig:
+    """Agent tokens, heads and the behaviour-cloning / reward phase (`dreamer4.agent`, paper §3.3
+    `eq:bcrm`), plus the RL constants of imagination training (`eq:val`, `eq:pol`); docs/agent.md.
+
+    The agent phases build the world model with `dynamics.agent_tokens = agent.tokens` (an agent slot
+    that attends to everything while nothing attends back)."""
+
+    tokens: int = 1  # A agent tokens per frame; their outputs are concatenated into the heads' input
+    # Task input of the agent tokens: one-hot over `envs.tasks.AGENT_TASKS` → linear (the paper's;
+    # text embeddings would do as well). "none": the no-task variants — the one-hot is zeroed, so
+    # the agent tokens get one learned constant and the policy is not steerable.
+    task_input: Literal["onehot", "none"] = "onehot"
+    # True: finetune the pretrained world model (WM+BC). False: the "BC from scratch" baseline — the
+    # same network randomly initialised, clean inputs (τ = 1), BC + reward losses only.
+    world_model: bool = True
+    head_hidden: int = 256  # width of the MLP heads' hidden layers
+    head_layers: int = 1  # hidden layers of each MLP head (shared by its MTP output layers)
+    mtp: int = 8  # L: multi-token prediction distances (one output layer each)
+    bins: int = 255  # symexp twohot bins of the reward and value heads
+    bin_range: float = 20.0  # bins span [−bin_range, bin_range] in symlog space
+    relevant_frac: float = 0.5  # share of batch items drawn to contain a task event (paper: 50%)
+    # Items the reward loss covers: "relevant" (the brief: BC and reward only on the relevant half)
+    # or "all" (uniform items too, with their random task: mostly zero reward).
+    reward_items: Literal["relevant", "all"] = "relevant"
+    bc_scale: float = 1.0
+    reward_scale: float = 1.0
+    dynamics_scale: float = 1.0  # video-prediction loss on the uniform half (world_model only)
+    gamma: float = 0.997  # discount γ (eq:val)
+    lam: float = 0.95  # λ of the λ-returns; the paper does not state it: DreamerV3's 0.95
+    pmpo_alpha: float = 0.5  # α: weight of the positive-advantage set (eq:pol)
+    pmpo_beta: float = 0.3  # β: scale of the reverse KL to the frozen BC prior (eq:pol)
+
+    def __post_init__(self):
+        for key in ("tokens", "head_hidden", "mtp"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"agent.{key}={getattr(self, key)} must be ≥ 1")
+        if self.head_layers < 0:
+            raise ConfigError(f"agent.head_layers={self.head_layers} must be ≥ 0")
+        if self.bins < 2 or self.bin_range <= 0:
+            raise ConfigError(f"agent.bins={self.bins} must be ≥ 2 and agent.bin_range={self.bin_range} > 0")
+        for key in ("relevant_frac", "pmpo_alpha", "lam"):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                raise ConfigError(f"agent.{key}={getattr(self, key)} must lie in [0, 1]")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ConfigError(f"agent.gamma={self.gamma} must lie in (0, 1]")
+        for key in ("bc_scale", "reward_scale", "dynamics_scale", "pmpo_beta"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"agent.{key}={getattr(self, key)} must be ≥ 0")
+
+
+@dataclass
+class ImagineConfig:
+    """Imagination training (`dreamer4.agent.imagination`, paper §3.3 "Reinforcement learning"):
+    one rollout per dataset context, the transformer frozen, policy and value heads trained."""
+
+    context: int = 4  # dataset frames that start each rollout (≤ dynamics context C − 1)
+    horizon: int = 16  # imagined frames per rollout (the paper does not state it; DreamerV3: 15)
+    batch_size: int = 16  # contexts = rollouts per update
+    relevant_frac: float = 0.5  # share of contexts drawn around a task event (the agent mixture)
+    policy_scale: float = 1.0
+    value_scale: float = 1.0
+
+    def __post_init__(self):
+        for key in ("context", "horizon", "batch_size"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"imagine.{key}={getattr(self, key)} must be ≥ 1")
+        if not 0.0 <= self.relevant_frac <= 1.0:
+            raise ConfigError(f"imagine.relevant_frac={self.relevant_frac} must lie in [0, 1]")
+
+
+@dataclass
+class DiamondConfig:
+    """Offline diamond evaluation (`dreamer4.experiments.diamond`, paper §4.1, `tab:rl_success`)."""
+
+    episodes: int = 64  # evaluation episodes per agent (paper: 1000)
+    steps: int = 1000  # env steps per episode (paper: 60 minutes of Minecraft)
+    # World seeds of the evaluation episodes: seed, seed + 1, …, seed + episodes − 1. They must not
+    # meet the dataset's seeds (collect.seed + i, checked against the manifest): unseen worlds.
+    seed: int = 1_000_000
+    envs: int = 64  # episodes played in lockstep with one batched policy call per step
+    sample: bool = True  # sample actions from the policy; False = its most likely action
+    min_success: float = 0.005  # timings of milestones below this success rate are omitted (paper)
+
+    def __post_init__(self):
+        for key in ("episodes", "steps", "envs"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"diamond.{key}={getattr(self, key)} must be ≥ 1")
+        if self.seed < 0:
+            raise ConfigError(f"diamond.seed={self.seed} must be ≥ 0")
+        if not 0.0 <= self.min_success <= 1.0:
+            raise ConfigError(f"diamond.min_success={self.min_success} must lie in [0, 1]")
+
+
+@dataclass
 class Config:
     profile: str = "small"
     seed: int = 0
@@ -267,6 +361,9 @@ class Config:
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    imagine: ImagineConfig = field(default_factory=ImagineConfig)
+    diamond: DiamondConfig = field(default_factory=DiamondConfig)
 
     def path(self, template: str) -> Path:
         return Path(template.format(profile=self.profile, domain=self.env.domain))

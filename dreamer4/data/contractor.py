@@ -223,6 +223,8 @@ class Contractor:
         self._ach_total = 0
         self._sig, self._still = None, 0
         self._cost_t, self._cost = -1, None
+        self._light, self._dusk, self._night = 1.0, False, False
+        self._health, self._hurt_t = 9, -100
         self.goal = "start"  # name of the goal behind the last action (for inspection)
         self.replans = 0
 
@@ -235,6 +237,7 @@ class Contractor:
             self._world = world
             self._ids = dict(world._mat_ids)
             self._walk_ids = [self._ids[n] for n in constants.walkable]
+            self._open_ids = self._walk_ids + [self._ids["water"], self._ids["lava"]]
         s = _Snap(world, player)
         self._t += 1
         r = self._rng.random_sample(4)  # fixed draws per step keep the stream aligned
@@ -256,6 +259,17 @@ class Contractor:
     # ----------------------------------------------------------------- top level
 
     def _bookkeeping(self, s: _Snap) -> None:
+        light = s.world.daylight
+        self._dusk = light < self._light  # the light is falling: evening or night
+        self._light = light
+        # Zombies spawn in grassy chunks whenever the light is below ~0.83 (most below 0.5),
+        # and every fresh zombie lands a hit before it can be killed. So the dusk-to-dawn part
+        # of Crafter's 300-step day (light < 0.85 falling, < 0.8 rising; ~60%) is spent
+        # sealed in, sleeping while energy is short; drink and food are topped up before.
+        self._night = light < (0.85 if self._dusk else 0.8)
+        if s.inv["health"] < self._health:
+            self._hurt_t = self._t
+        self._health = s.inv["health"]
         total = sum(s.player.achievements.values())
         if total != self._ach_total:  # the world changed in a way we caused: retry goals
             self._ach_total = total
@@ -271,13 +285,18 @@ class Contractor:
             self._explore = 8
 
     def _urgent(self, s: _Snap) -> bool:
-        return (s.inv["health"] <= 3 or s.inv["drink"] <= 1 or s.inv["food"] <= 1
-                or bool(self._adjacent_enemy(s)))
+        return (s.inv["health"] <= 5 or s.inv["drink"] <= 1 or s.inv["food"] <= 1
+                or self._night or self._need == "rest" or self._t - self._hurt_t < 10
+                or self._adjacent_enemy(s) is not None or self._arrow_threat(s))
 
     def _decide(self, s: _Snap) -> int:
         if s.sleeping:
             self.goal = "sleeping"
             return NOOP
+        if self._adjacent_enemy(s) is None:
+            a = self._side_craft(s)  # one step, and a sword pays for itself in the next fight
+            if a is not None:
+                return a
         for name, fn in (("survive", self._survive), ("progress", self._progress),
                          ("wander", self._wander_goal)):
             a = fn(s)
@@ -312,25 +331,62 @@ class Contractor:
         return a
 
     def _explore_action(self, s: _Snap, r: float) -> int:
+        """Momentum random walk with idling; never towards lava, turns away from walls."""
         if r < 0.15:
-            return NOOP  # idling
-        if r < 0.35:  # turn somewhere new
+            return NOOP
+        if r < 0.35:
             self._explore_dir = _DIRS[int((r - 0.15) / 0.2 * 4) % 4]
-        for k in range(4):  # keep away from lava; rotate until a safe direction
+        for k in range(4):
             d = _DIRS[(_DIRS.index(self._explore_dir) + k) % 4]
-            if not self._near_lava(s, s.x + d[0], s.y + d[1]):
+            if self._free(s, s.x + d[0], s.y + d[1]) and not self._near_lava(
+                    s, s.x + d[0], s.y + d[1]):
                 self._explore_dir = d
                 return _MOVE[d]
         return NOOP
 
+    def _free(self, s: _Snap, x: int, y: int) -> bool:
+        return s.inside(x, y) and s.mat[x, y] in self._walk_ids and s.obj_at(x, y) is None
+
     # ----------------------------------------------------------------- survival
 
     def _adjacent_enemy(self, s: _Snap):
+        """Direction of a zombie/skeleton next to us, the one we face first (no turning)."""
+        found = None
         for o in s.near:
             if isinstance(o, (objects.Zombie, objects.Skeleton)):
-                dx, dy = int(o.pos[0]) - s.x, int(o.pos[1]) - s.y
-                if abs(dx) + abs(dy) == 1:
-                    return dx, dy
+                d = (int(o.pos[0]) - s.x, int(o.pos[1]) - s.y)
+                if abs(d[0]) + abs(d[1]) == 1:
+                    if d == s.facing:
+                        return d
+                    found = found or d
+        return found
+
+    def _arrow_threat(self, s: _Snap):
+        """The flight direction of an arrow that will hit us if we stay, else None."""
+        for o in s.near:
+            if not isinstance(o, objects.Arrow):
+                continue
+            (fx, fy), ax, ay = o.facing, int(o.pos[0]), int(o.pos[1])
+            k = (s.x - ax) * fx + (s.y - ay) * fy  # steps along its flight
+            if not (0 < k <= 5 and ax + k * fx == s.x and ay + k * fy == s.y):
+                continue
+            if all(s.mat[ax + i * fx, ay + i * fy] in self._open_ids
+                   and s.obj_at(ax + i * fx, ay + i * fy) is None for i in range(1, k)):
+                return int(fx), int(fy)
+        return None
+
+    def _dodge(self, s: _Snap):
+        """Step out of an incoming arrow's line, or wall it off when facing it."""
+        f = self._arrow_threat(s)
+        if f is None:
+            return None
+        for d in ((f[1], f[0]), (-f[1], -f[0])):
+            if self._free(s, s.x + d[0], s.y + d[1]) and not self._near_lava(
+                    s, s.x + d[0], s.y + d[1]):
+                return _MOVE[d]
+        back = (-f[0], -f[1])
+        if s.facing == back and s.inv["stone"] > 0 and self._free(s, s.x + back[0], s.y + back[1]):
+            return _A["place_stone"]
         return None
 
     def _survive(self, s: _Snap):
@@ -338,29 +394,37 @@ class Contractor:
         if d is not None:
             self.goal = "survive:fight"
             return DO if s.facing == d else _MOVE[d]
-        inv = s.inv
-        night = s.world.daylight < 0.35
+        d = self._dodge(s)
+        if d is not None:
+            self.goal = "survive:dodge"
+            return d
+        inv, night = s.inv, self._night
+        evening = self._dusk and s.world.daylight < 0.99
         # Leave a need once it is met.
         if self._need == "drink" and inv["drink"] >= 9:
             self._need = None
         if self._need == "food" and inv["food"] >= 7:
             self._need = None
-        if self._need == "sleep" and inv["energy"] >= 9 and inv["health"] > 3 and not night:
+        if self._need == "rest" and not night and not s.sleeping and inv["health"] >= 8 \
+                and inv["energy"] >= 3:
             self._need = None
-        if self._need == "sleep" and inv["energy"] >= 9 and inv["health"] >= 7:
-            self._need = None
-        # Critical thirst/hunger interrupt anything; otherwise start a need when due.
-        if inv["drink"] <= 2 and self._need != "drink":
+        # Critical thirst/hunger interrupt anything (at night only at the last moment: a
+        # point of health lost to thirst is cheaper than a zombie's two); otherwise start a
+        # need when it is due.
+        critical = 1 if night else 2
+        if inv["drink"] <= critical and self._need != "drink":
             self._need = "drink"
-        elif inv["food"] <= 2 and self._need not in ("food", "drink"):
+        elif inv["food"] <= critical and self._need not in ("food", "drink"):
             self._need = "food"
+        elif self._need is None and night:
+            self._need = "rest"
         elif self._need is None:
-            if inv["drink"] <= 4:
+            if inv["drink"] <= 4 or (evening and not night and inv["drink"] <= 7):
                 self._need = "drink"
-            elif inv["food"] <= 4:
+            elif inv["food"] <= 4 or (evening and not night and inv["food"] <= 6):
                 self._need = "food"
-            elif inv["energy"] <= 2 or inv["health"] <= 3 or (night and inv["energy"] <= 6):
-                self._need = "sleep"
+            elif inv["energy"] <= 2 or inv["health"] <= 5:
+                self._need = "rest"
             elif inv["drink"] <= 7 and self._close(s, "water", 2):
                 self._need = "drink"
             elif inv["food"] <= 6 and self._close_cow(s, 3):
@@ -373,7 +437,7 @@ class Contractor:
         elif self._need == "food":
             a = self._interact(s, ("food",), self._food_mask(s), DO)
         else:
-            a = self._sleep(s)
+            a = self._rest(s)
         if a is None:  # unreachable for now: let progress go on, retry after the cooldown
             self._need = None
         return a
@@ -393,13 +457,18 @@ class Contractor:
                 m[int(o.pos[0]), int(o.pos[1])] = True
         return m
 
-    def _sleep(self, s: _Snap):
+    def _rest(self, s: _Snap):
+        """Sleep (or wait, at full energy) sealed in a pocket; find or dig one first."""
         if self._script:
             a = self._run_script(s)
             if a is not None:
                 return a
         if self._enclosed(s):
             return SLEEP if s.inv["energy"] < 9 else NOOP
+        front = (s.x + s.facing[0], s.y + s.facing[1])
+        if (s.inv["stone"] > 0 and s.inside(*front) and s.mat[front] in self._walk_ids
+                and s.obj_at(*front) is None and self._enclosed(s, block=front)):
+            return _A["place_stone"]  # re-seal a pocket that was opened (noise, waking up)
         goal, dirs = self._pocket_goal(s)
         a = self._navigate(s, ("shelter",), goal, limit=60)
         if a == _HERE:
@@ -444,16 +513,20 @@ class Contractor:
             self._cooldown[("shelter",)] = self._t + 5
         return a
 
-    def _enclosed(self, s: _Snap) -> bool:
-        """True when the zombie-walkable cells connected to us are at most two (a pocket)."""
+    def _enclosed(self, s: _Snap, block: tuple | None = None) -> bool:
+        """True when the cells connected to us that a zombie can walk or an arrow can fly
+        (grass, sand, path, water, lava) are at most two (a pocket), optionally as if cell
+        `block` were walled up."""
         neigh = _neighbours(s.W, s.H)
-        flat, walk = s.mat.reshape(-1), self._walk_ids
+        flat, walk = s.mat.reshape(-1), self._open_ids
         seen, stack = {s.u}, [s.u]
+        if block is not None:
+            seen.add(block[0] * s.H + block[1])
         while stack:
             for v in neigh[stack.pop()]:
                 if v not in seen and flat[v] in walk:
                     seen.add(v)
-                    if len(seen) > 2:
+                    if len(seen) > 2 + (block is not None):
                         return False
                     stack.append(v)
         return True
@@ -465,8 +538,7 @@ class Contractor:
         free = walk.copy()
         for o in s.near:
             free[int(o.pos[0]), int(o.pos[1])] = False
-        lava = mat == ids["lava"]
-        solid = ~walk & ~lava
+        solid = ~np.isin(mat, self._open_ids)  # stops zombies and arrows alike
         enter = free | self._minable(s, mat)
         if s.inv["stone"] == 0:  # the seal needs a stone: X or Y must yield one
             gives = (mat == ids["stone"]) & self._can_collect(s, "stone")
@@ -507,9 +579,6 @@ class Contractor:
                 if a is not None:
                     return a
                 self._gather = None
-        a = self._side_craft(s)
-        if a is not None:
-            return a
         for m in self.allowed:
             if not self._achieved(s, m):
                 self.goal = f"progress:{m}"
@@ -723,6 +792,9 @@ class Contractor:
             elif isinstance(o, (objects.Zombie, objects.Skeleton)):
                 cost[max(x - 1, 0): x + 2, max(y - 1, 0): y + 2] += 2.0
                 cost[x, y] += 4.0
+                if isinstance(o, objects.Skeleton):  # its arrows fly along rows and columns
+                    cost[max(x - 5, 0): x + 6, y] += 2.0
+                    cost[x, max(y - 5, 0): y + 6] += 2.0
             elif isinstance(o, objects.Cow):
                 cost[x, y] += 3.0
         self._cost_t, self._cost = self._t, cost.ravel().tolist()

@@ -15,3 +15,7 @@ dynamics:
   registers: 8
   transformer: {width: 512, depth: 12, heads: 8, kv_heads: 2, temporal_every: 4, temporal_mode: time, context: 32}
 sampling: {steps: 4, eval_rollouts: 8, eval_context: 8, eval_frames: 32}
+# agent (docs/agent.md)
+agent: {head_hidden: 512}
+imagine: {context: 8, horizon: 32, batch_size: 64}
+diamond: {episodes: 256, steps: 10000, envs: 128}

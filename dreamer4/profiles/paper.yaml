@@ -2,8 +2,13 @@
 # Instantiates on the meta device here; trains only on a cluster (torchrun + FSDP).
 collect: {episodes: 4096, length: 10000, workers: 16}
 loader: {batch_size: 1, seq_len: 64, long_seq_len: 256, long_every: 10}
+# tokenizer (paper §3.1, appendix A): 360×640 frames zero-padded to 384×640, patch 16 → 960
+# patch tokens, N_b=512 latents × D_b=16. Width/depth are not in the paper: 2×16 layers at width
+# 1024 give its ≈400M parameters (docs/tokenizer.md). Heads and context are our choice.
 tokenizer:
   image_size: 640
+  image_height: 360
+  pad: [24, 0]
   patch: 16
   num_latents: 512
   bottleneck_dim: 16
@@ -19,3 +24,7 @@ dynamics:
   registers: 8
   transformer: {width: 2048, depth: 36, heads: 16, kv_heads: 4, temporal_every: 4, temporal_mode: time, context: 192}
 sampling: {steps: 4, eval_rollouts: 16, eval_context: 32, eval_frames: 64}
+# agent (paper §3.3, §4.1): MTP L=8, 1000 evaluation episodes. Head width is not in the paper.
+agent: {head_hidden: 1024}
+imagine: {context: 32, horizon: 64, batch_size: 256}
+diamond: {episodes: 1000, steps: 10000, envs: 250}

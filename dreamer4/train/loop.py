@@ -209,7 +209,7 @@ def train_loop(
         dt = time.perf_counter() - t0
         elapsed += dt
         if step % tc.log_every == 0 or step == tc.steps:
-            values = {k: float(v) for k, v in out.items() if k != "tokens"}
+            values = {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in out.items() if k != "tokens"}
             if "tokens" in out:
                 values["tokens_per_s"] = float(out["tokens"]) / dt
             last_train = metrics.write(step, "train", time_s=elapsed, lr=lr, grad_norm=float(grad_norm),

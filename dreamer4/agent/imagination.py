@@ -1,0 +1,155 @@
+"""Imagination training (paper §3.3 "Reinforcement learning", `eq:val`, `eq:pol`).
+
+One rollout per dataset context: the frozen world model continues each context for H frames with
+`dreamer4.sampling.InteractiveSampler` (K shortcut steps per frame, KV cache, past frames
+re-noised to τ_ctx), the action of every step drawn from the current policy head; the reward head
+annotates rewards and the value head values; λ-returns give targets for the value head and
+advantage signs for PMPO, whose prior is a frozen copy of the BC policy head.
+
+Rollout bookkeeping (imagined states s_0 … s_H, features h_t = agent-token outputs):
+    s_0        the last context frame (h_0 from the context prefill pass)
+    a_{t+1}    ~ π(·|h_t), distance-1 policy head; conditions frame t + 1
+    s_{t+1}    generated frame; h_{t+1} from its cache-write pass (the pass that also commits it,
+               at τ_ctx — exactly what the acting policy sees in the real env, `agent.policy`)
+    r_{t+1}    reward head distance 0 at h_{t+1} (the reward of entering s_{t+1})
+    v_t        value head at h_t
+    c_t        1: the world model has no termination head; imagined states never end
+Policy loss over s_0 … s_{H−1} with the actions a_1 … a_H; value loss on the same states.
+
+Notable choices
+- The transformer, task embedding and reward head are frozen (the paper's footnote: finetuning
+  the transformer too needs the dynamics/BC/reward losses kept on); only policy and value heads
+  learn. Rollouts run without gradients; the heads are re-applied to the detached features, so
+  the update costs two small MLPs.
+- `TaskConditioned` adapts an `AgentModel` to the sampler's model interface: it feeds the task
+  tokens into every pass and keeps the agent outputs of the last cache-write pass. The sampler
+  runs under `torch.inference_mode`; features are cloned out of it before the update.
+- Returns bootstrap from the current value head (no slow target network), advantages use its
+  estimate at the same state; PMPO only needs their sign.
+
+Dimension letters: B rollouts (= contexts), Tc context frames, H horizon, F feature width.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dreamer4.agent import losses as L
+from dreamer4.agent.heads import AgentModel, PolicyHead
+from dreamer4.config import AgentConfig, ObjectiveConfig, SamplingConfig
+from dreamer4.objectives import LossOutput
+from dreamer4.sampling import InteractiveSampler
+
+
+class TaskConditioned(nn.Module):
+    """An `AgentModel` seen as a plain dynamics model by `InteractiveSampler` (see module doc)."""
+
+    def __init__(self, agent: AgentModel):
+        super().__init__()
+        self.agent = agent
+        self.tokens: Tensor | None = None  # (B, A, D) task tokens of the current stream
+        self.last_agent: Tensor | None = None  # (B, T, A, D) agent outputs of the last write pass
+
+    # the attributes the sampler reads
+    @property
+    def k_max(self) -> int:
+        return self.agent.dynamics.k_max
+
+    @property
+    def context(self) -> int:
+        return self.agent.dynamics.context
+
+    @property
+    def latent_tokens(self) -> int:
+        return self.agent.dynamics.latent_tokens
+
+    @property
+    def latent_dim(self) -> int:
+        return self.agent.dynamics.latent_dim
+
+    @property
+    def space(self):
+        return self.agent.dynamics.space
+
+    def init_cache(self, batch_size: int):
+        return self.agent.dynamics.init_cache(batch_size)
+
+    def set_task(self, task: Tensor) -> None:
+        with torch.no_grad():
+            self.tokens = self.agent.heads.task(task)
+        self.last_agent = None
+
+    def forward(self, z, tau, d, action=None, action_mask=None, single_image=None, agent=None, cache=None,
+                write: bool = False):
+        if self.tokens is None:
+            raise RuntimeError("call set_task(task) before streaming")
+        B, T = z.shape[:2]
+        if self.tokens.shape[0] != B:
+            raise ValueError(f"task tokens are for {self.tokens.shape[0]} streams, the pass has {B}")
+        tokens = self.tokens[:, None].expand(B, T, -1, -1)
+        out = self.agent.dynamics(z, tau, d, action, action_mask, single_image, agent=tokens, cache=cache,
+                                  write=write)
+        if write:
+            self.last_agent = out.agent
+        return out
+
+    def features(self) -> Tensor:
+        """Features of the last committed frame (B, F), as a normal (non-inference) tensor."""
+        return AgentModel.features(self.last_agent[:, -1]).clone()
+
+
+def rollout(agent: AgentModel, objective: ObjectiveConfig, sampling: SamplingConfig, context: Tensor, task: Tensor,
+            horizon: int, context_action=None, context_mask: Tensor | None = None,
+            generator: torch.Generator | None = None, greedy: bool = False) -> dict:
+    """Imagine `horizon` frames after each context (B, Tc, N_b, D_b) under its task (B,), actions from
+    the agent's current policy head. Returns features (B, H + 1, F) of s_0 … s_H, the actions
+    a_1 … a_H (the space's value format with leading (B, H)) and the latents z (B, H, N_b, D_b)."""
+    model = TaskConditioned(agent)
+    sampler = InteractiveSampler(model, objective, sampling)
+    B = context.shape[0]
+    model.set_task(task)
+    sampler.reset(B, context=context, context_action=context_action, context_mask=context_mask,
+                  generator=generator, device=context.device)
+    feats, acts, zs = [model.features()], [], []
+    with torch.inference_mode():
+        for _ in range(horizon):
+            a = agent.heads.policy.sample(agent.heads.act_logits(feats[-1]), generator=generator, greedy=greedy)
+            zs.append(sampler.step(a, generator=generator))
+            acts.append(a)
+            feats.append(model.features())
+    space = agent.space
+    if len(space.components) == 1:
+        actions = torch.stack(acts, dim=1).clone()
+    else:
+        actions = {c.name: torch.stack([a[c.name] for a in acts], dim=1).clone() for c in space.components}
+    return {"features": torch.stack(feats, dim=1).clone(), "action": actions,
+            "z": torch.cat(zs, dim=1).clone()}
+
+
+def imagination_loss(agent: AgentModel, prior: PolicyHead, features: Tensor, actions, cfg: AgentConfig,
+                     policy_scale: float = 1.0, value_scale: float = 1.0) -> LossOutput:
+    """PMPO policy loss + twohot value loss on one batch of rollouts (features (B, H + 1, F)).
+
+    Terms: `policy` (= pmpo_neg + pmpo_pos + prior_kl, in nats) and `value`, already scaled."""
+    heads = agent.heads
+    B, H1 = features.shape[:2]
+    H = H1 - 1
+    h = features.detach()
+    with torch.no_grad():
+        reward = heads.reward_now(h)  # (B, H + 1): r_t of entering s_t (r_0 unused)
+        value = L.twohot_decode(heads.value_logits(h), heads.bins)  # (B, H + 1)
+        cont = torch.ones_like(reward)
+        returns = L.lambda_returns(reward, value, cont, cfg.gamma, cfg.lam)  # (B, H)
+        advantage = returns - value[:, :H]
+        prior_logits = prior(h[:, :H], index=0)
+    logits = heads.act_logits(h[:, :H])  # (B, H, O)
+    log_prob = heads.policy.log_prob(logits, actions)
+    kl = heads.policy.kl(logits, prior_logits)
+    pmpo, pm = L.pmpo_loss(log_prob, advantage, kl, cfg.pmpo_alpha, cfg.pmpo_beta)
+    policy = sum(pmpo.values())
+    value_loss = L.value_loss(heads.value_logits(h[:, :H]), returns, heads.bins)
+    metrics = {**{k: v.detach() for k, v in pmpo.items()}, **pm,
+               "return": returns.mean(), "reward": reward[:, 1:].mean(), "value": value.mean(),
+               "entropy": heads.policy.entropy(logits).mean().detach(), "kl": kl.mean().detach()}
+    return LossOutput(terms={"policy": policy_scale * policy, "value": value_scale * value_loss}, metrics=metrics)

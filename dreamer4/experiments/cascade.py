@@ -1,0 +1,380 @@
+"""Run a spec row by row: the design cascade of `tab:ablations` (`ablations/cascade.yaml`) or any
+spec of the same shape (`ablations/nfe.yaml`). `make table-ablations` = `dreamer4 cascade run`
+then `dreamer4 cascade table`.
+
+The runner owns the bookkeeping; the science plugs in through one function:
+
+    measure(row: ResolvedRow, shared: dict, out_dir: Path) -> dict of metrics
+
+`row.config` is the row's fully resolved config (`row.sweep` its evaluation points, if the spec
+sweeps), `shared` holds the outputs of the shared stages (computed once per invocation, before
+the first row that needs measuring) plus `shared["progress"]`, a callable `progress(phase,
+fraction=None)` for log lines; `out_dir` is the row's own work folder
+(`runs/<profile>/<experiment>/<row id>-<config hash>/`: checkpoints there make an interrupted row
+resume; a config change gets a fresh folder). The metrics the tables expect are in docs/cascade.md
+and `check_metrics`; for the cascade: `train_step_s`, `fps`, `fvd`, `fvd_chunks` (N),
+`fvd_extractor`, optional `<metric>_spread` (one-sigma-like absolute spread, used by the claims).
+
+Per row the runner writes `results/<experiment>/<profile>/<row id>.json` atomically: the metrics,
+`run_record(cfg)` (resolved config, its hash, provenance: git commit, versions, machine), the spec
+version and the row's diff. A row is skipped when its file holds the same config hash, spec version
+and sweep; so a rerun after an interruption resumes at the first unfinished row, and editing one
+row re-measures it and every row after it (their configs changed too, the cascade is cumulative).
+Before each row the RNGs are seeded from `config.seed`, so a resumed run measures what an
+uninterrupted one would have.
+
+The default `measure` and the unimplemented shared stages are placeholders that fail before any
+work is done, naming what provides them.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+from dreamer4.config import REPO_ROOT, Config, run_record
+from dreamer4.experiments.spec import ResolvedRow, Spec, flatten, load_spec, resolve, select
+from dreamer4.io import atomic_write_json
+
+RESULT_FORMAT = 1  # bump when the result file layout changes
+MEASURE_ISSUE = "the cascade measurement issue (lead / dynamics engineer)"
+
+Measure = Callable[[ResolvedRow, dict, Path], dict]
+
+
+class MeasureError(ValueError):
+    """A measure returned metrics that the tables cannot use; nothing was written for the row."""
+
+
+# --------------------------------------------------------------------------- plug-in points
+
+
+class Placeholder:
+    """A callable standing in for a piece that is not written yet. `run_cascade` refuses to start
+    while any is plugged in, before doing any work, and lists them all."""
+
+    def __init__(self, what: str, provided_by: str, hint: str = ""):
+        self.what, self.provided_by, self.hint = what, provided_by, hint
+
+    @property
+    def message(self) -> str:
+        hint = f" ({self.hint})" if self.hint else ""
+        return f"{self.what} is not implemented yet: provided by {self.provided_by}{hint}"
+
+    def __call__(self, *args, **kwargs):
+        raise NotImplementedError(self.message)
+
+    def __repr__(self) -> str:
+        return f"Placeholder({self.what!r})"
+
+
+placeholder_measure = Placeholder(
+    "cascade measure (train the row's dynamics model, median train-step seconds, interactive FPS, FVD)",
+    MEASURE_ISSUE, "plug a `measure(row, shared, out_dir) -> metrics` into DEFAULT_MEASURE; contract in docs/cascade.md")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A shared stage: `run(config, shared, work_dir) -> value`, stored as `shared[name]`.
+
+    `sections`: dotted config prefixes the stage reads. Every row being measured must agree on
+    them (checked), since the stage runs once with the first such row's config."""
+
+    name: str
+    run: Callable[[Config, dict, Path], Any]
+    sections: tuple[str, ...]
+
+
+def _dataset(cfg: Config, shared: dict, work_dir: Path):
+    from dreamer4.data.collect import collect  # resumable; skips recorded episodes
+
+    return collect(cfg)
+
+
+_DATA = ("seed", "data_dir", "env", "contractor", "collect")
+DEFAULT_STAGES: tuple[Stage, ...] = (
+    Stage("dataset", _dataset, _DATA),
+    Stage("tokenizer", Placeholder("shared stage 'tokenizer' (train once, cache latents)", MEASURE_ISSUE,
+                                   "dreamer4.train.tokenizer.train_tokenizer + dreamer4 encode"),
+          _DATA + ("tokenizer",)),
+    Stage("bc_policy", Placeholder("shared stage 'bc_policy' (the fixed behavioural-cloning policy that "
+                                   "chooses actions for every row's FVD videos)", MEASURE_ISSUE),
+          _DATA + ("tokenizer",)),
+    Stage("fvd_reference", Placeholder("shared stage 'fvd_reference' (holdout I3D statistics)", MEASURE_ISSUE,
+                                       "dreamer4.metrics.fvd.holdout_stats"),
+          _DATA + ("tokenizer",)),
+)
+DEFAULT_MEASURE: Measure = placeholder_measure
+
+
+def _placeholders(measure: Measure, stages: Iterable[Stage]) -> list[str]:
+    found = [measure.message] if isinstance(measure, Placeholder) else []
+    return found + [s.run.message for s in stages if isinstance(s.run, Placeholder)]
+
+
+def _check_sections(stages: Iterable[Stage], rows: list[ResolvedRow]) -> None:
+    first = flatten(rows[0].config)
+    for stage in stages:
+        for row in rows[1:]:
+            other = flatten(row.config)
+            for key, value in first.items():
+                if any(key == s or key.startswith(s + ".") for s in stage.sections) and other[key] != value:
+                    raise MeasureError(
+                        f"shared stage {stage.name!r} runs once, but rows {rows[0].id!r} and {row.id!r} differ "
+                        f"in {key} ({value!r} vs {other[key]!r}); a row may not change what a shared stage reads")
+
+
+# --------------------------------------------------------------------------- results
+
+
+def results_dir(results_root: str | Path, spec: Spec, profile: str) -> Path:
+    return Path(results_root) / spec.experiment / profile
+
+
+def result_path(results_root: str | Path, spec: Spec, profile: str, row_id: str) -> Path:
+    return results_dir(results_root, spec, profile) / f"{row_id}.json"
+
+
+def read_result(path: Path) -> dict | None:
+    """A result file's content, or None if it is missing or unreadable (a reader never trusts a
+    half-written file; writes are atomic, so this is only a hand-edited or foreign file)."""
+    import json
+
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def staleness(record: dict | None, row: ResolvedRow, spec: Spec) -> str | None:
+    """None if `record` is a current result of `row`; else why not (for logs and table notes)."""
+    if record is None:
+        return "no result"
+    if record.get("result_format") != RESULT_FORMAT:
+        return f"result format {record.get('result_format')} ≠ {RESULT_FORMAT}"
+    if record.get("spec", {}).get("version") != spec.version:
+        return f"spec version {record.get('spec', {}).get('version')} ≠ {spec.version}"
+    if record.get("config_hash") != row.config_hash:
+        return f"config changed ({record.get('config_hash')} → {row.config_hash})"
+    sweep = {"key": spec.sweep.key, "values": list(spec.sweep.values)} if spec.sweep else None
+    if record.get("sweep") != sweep:
+        return "sweep changed"
+    if not isinstance(record.get("metrics"), dict):
+        return "no metrics"
+    return None
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_point(m: Any, metrics: tuple[str, ...], where: str) -> None:
+    if not isinstance(m, dict):
+        raise MeasureError(f"{where}: metrics must be a dict, got {type(m).__name__}")
+    for key in metrics:
+        if not _finite(m.get(key)):
+            raise MeasureError(f"{where}: metric {key!r} must be a finite number, got {m.get(key)!r} "
+                               f"(required: {', '.join(metrics)})")
+        spread = m.get(f"{key}_spread")
+        if spread is not None and not (_finite(spread) and spread >= 0):
+            raise MeasureError(f"{where}: {key}_spread must be a finite number ≥ 0, got {spread!r}")
+    if "fvd" in metrics:
+        n = m.get("fvd_chunks")
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise MeasureError(f"{where}: 'fvd_chunks' (N, the number of generated 16-frame chunks) must be "
+                               f"an int ≥ 1, got {n!r}; FVD is reported with its N (DESIGN §8)")
+        if not isinstance(m.get("fvd_extractor"), str) or not m["fvd_extractor"]:
+            raise MeasureError(f"{where}: 'fvd_extractor' (the feature extractor's id) must be a non-empty "
+                               f"string, got {m.get('fvd_extractor')!r}")
+
+
+def check_metrics(metrics: Any, spec: Spec, row: ResolvedRow) -> None:
+    """What the tables need from a measure (see the module docstring and docs/cascade.md)."""
+    where = f"measure of row {row.id!r}"
+    if not spec.sweep:
+        _check_point(metrics, spec.metrics, where)
+        return
+    if not isinstance(metrics, dict) or not isinstance(metrics.get("sweep"), list):
+        raise MeasureError(f"{where}: a sweep spec's metrics need 'sweep': a list with one dict per "
+                           f"{spec.sweep.key} value, each with 'value' and {', '.join(spec.metrics)}")
+    got = [p.get("value") if isinstance(p, dict) else None for p in metrics["sweep"]]
+    if [str(v) for v in got] != [str(v) for v in spec.sweep.values]:
+        raise MeasureError(f"{where}: sweep values {got} ≠ the spec's {list(spec.sweep.values)} (same order)")
+    for point in metrics["sweep"]:
+        _check_point(point, spec.metrics, f"{where} at {spec.sweep.key}={point['value']}")
+
+
+def spec_relpath(path: Path) -> str:
+    """`path` relative to the repository when inside it (as recorded in result files)."""
+    try:
+        return str(path.resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
+def make_record(spec: Spec, profile: str, row: ResolvedRow, metrics: dict, wall_s: float) -> dict:
+    header = run_record(row.config)
+    prov = header["provenance"]
+    return {
+        "result_format": RESULT_FORMAT,
+        "experiment": spec.experiment,
+        "spec": {"path": spec_relpath(spec.path), "version": spec.version},
+        "profile": profile,
+        "row": {"id": row.id, "name": row.name, "index": row.index, "parent": row.parent,
+                "diff": {k: [a, b] for k, (a, b) in row.diff.items()}, "model": row.model},
+        "sweep": {"key": spec.sweep.key, "values": list(spec.sweep.values)} if spec.sweep else None,
+        "metrics": metrics,
+        "paper": row.paper,
+        "wall_s": wall_s,
+        "code_version": {"git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty")},
+        **header,
+    }
+
+
+def load_results(spec: Spec, profile: str, rows: list[ResolvedRow], results_root: str | Path = "results"
+                 ) -> tuple[dict[str, dict], dict[str, str]]:
+    """({row id: current record}, {row id: why it has none}) for the tables."""
+    current, missing = {}, {}
+    for row in rows:
+        record = read_result(result_path(results_root, spec, profile, row.id))
+        why = staleness(record, row, spec)
+        if why is None:
+            current[row.id] = record
+        else:
+            missing[row.id] = why
+    return current, missing
+
+
+# --------------------------------------------------------------------------- progress
+
+
+def _hms(seconds: float) -> str:
+    seconds = int(round(seconds))
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+class Progress:
+    """Log lines: which row, which phase, elapsed time and ETA (mean of the rows measured so far in
+    this invocation × rows left)."""
+
+    def __init__(self, label: str, todo: int, log: Callable[[str], None]):
+        self.label, self.todo, self.log = label, todo, log
+        self.t0 = time.perf_counter()
+        self.durations: list[float] = []
+        self.row: ResolvedRow | None = None
+        self.row_t0: float | None = None  # set while a row is being measured
+        self.position = ""
+
+    def start_row(self, row: ResolvedRow, position: str) -> None:
+        self.row, self.position, self.row_t0 = row, position, time.perf_counter()
+        self("start")
+
+    def end_row(self) -> float:
+        seconds = time.perf_counter() - self.row_t0
+        self.durations.append(seconds)
+        self.row_t0 = None
+        self(f"done in {_hms(seconds)}")
+        return seconds
+
+    def eta(self) -> str:
+        if not self.durations:
+            return "ETA after the first row"
+        mean = sum(self.durations) / len(self.durations)
+        left = mean * (self.todo - len(self.durations))
+        if self.row_t0 is not None:  # the current row is part of what is left, partly done
+            left -= min(time.perf_counter() - self.row_t0, mean)
+        return f"ETA {_hms(max(left, 0.0))}"
+
+    def __call__(self, phase: str, fraction: float | None = None) -> None:
+        frac = f" {100 * fraction:.0f}%" if fraction is not None else ""
+        where = f"row {self.position} {self.row.id} ({self.row.name})" if self.row else "shared"
+        self.log(f"[{self.label}] {where}: {phase}{frac} | elapsed {_hms(time.perf_counter() - self.t0)}, "
+                 f"{self.eta()}")
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _seed(seed: int) -> None:
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+# --------------------------------------------------------------------------- runner
+
+
+def run_cascade(
+    cfg_profile: str,
+    spec_path: str | Path,
+    rows: Iterable[str] | None = None,
+    measure: Measure = DEFAULT_MEASURE,
+    *,
+    stages: Iterable[Stage] = DEFAULT_STAGES,
+    overrides: Iterable[str] = (),
+    results_root: str | Path = "results",
+    work_dir: str | Path | None = None,
+    log: Callable[[str], None] = _stderr,
+) -> list[dict]:
+    """Measure every (selected) row of the spec at profile `cfg_profile` that has no current
+    result; return all selected rows' records in spec order. `overrides`: dotted config overrides
+    applied to the profile config before the spec. `work_dir`: folder for the shared stages and the
+    rows' work folders (default `runs/<profile>/<experiment>`)."""
+    spec = load_spec(spec_path)
+    stages = tuple(stages)
+    resolved = resolve(spec, cfg_profile, overrides)
+    chosen = select(resolved, rows)
+    label = f"{spec.experiment}/{cfg_profile}"
+    records: dict[str, dict] = {}
+    todo = []
+    for row in chosen:
+        record = read_result(result_path(results_root, spec, cfg_profile, row.id))
+        why = staleness(record, row, spec)
+        if why is None:
+            records[row.id] = record
+            log(f"[{label}] row {row.id}: current result kept (config {row.config_hash}, spec v{spec.version})")
+        else:
+            todo.append(row)
+            if record is not None:
+                log(f"[{label}] row {row.id}: will re-measure ({why})")
+    if not todo:
+        log(f"[{label}] nothing to do: {len(chosen)} rows have current results")
+        return [records[r.id] for r in chosen]
+
+    missing = _placeholders(measure, stages)
+    if missing:
+        raise NotImplementedError("cannot run the cascade yet:\n  - " + "\n  - ".join(missing))
+    _check_sections(stages, todo)
+    root = Path(work_dir) if work_dir is not None else todo[0].config.path(todo[0].config.runs_dir) / spec.experiment
+    progress = Progress(label, len(todo), log)
+    log(f"[{label}] {len(todo)} of {len(chosen)} rows to measure: {', '.join(r.id for r in todo)}")
+
+    shared: dict = {"progress": progress}
+    for stage in stages:
+        progress(f"stage {stage.name}")
+        shared[stage.name] = stage.run(todo[0].config, shared, root / "shared")
+
+    for k, row in enumerate(todo):
+        progress.start_row(row, f"{k + 1}/{len(todo)}")
+        _seed(row.config.seed)
+        t0 = time.perf_counter()
+        metrics = measure(row, shared, root / f"{row.id}-{row.config_hash}")
+        wall = time.perf_counter() - t0
+        check_metrics(metrics, spec, row)
+        record = make_record(spec, cfg_profile, row, metrics, wall)
+        atomic_write_json(result_path(results_root, spec, cfg_profile, row.id), record)
+        records[row.id] = record
+        progress.end_row()
+    return [records[r.id] for r in chosen]
