@@ -21,5 +21,10 @@ test: install
 bench: install
 	$(PY) -m pytest -q benchmarks --benchmark-only
 
+# The design cascade (tab:ablations): resumable; finished rows are skipped.
+table-ablations: install
+	$(PY) -m dreamer4 cascade run --profile $(PROFILE)
+	$(PY) -m dreamer4 cascade table --profile $(PROFILE)
+
 clean-venv:
 	rm -rf .venv

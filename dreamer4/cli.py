@@ -85,10 +85,8 @@ def _cmd_spec_show(args):
 
 
 def _load_measure(ref: str | None):
-    from dreamer4.experiments.cascade import DEFAULT_MEASURE
-
     if ref is None:
-        return DEFAULT_MEASURE
+        return None  # run_cascade's DEFAULT_MEASURE
     import importlib
 
     module, _, name = ref.partition(":")

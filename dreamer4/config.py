@@ -135,6 +135,10 @@ class TokenizerConfig:
     patch: int = 8
     num_latents: int = 32  # N_b
     bottleneck_dim: int = 16  # D_b
+    # Where latent tokens sit for the 2D RoPE: "none" = no grid position (all at (0, 0));
+    # "patch_grid" = latent i at patch i's (row, col) (needs num_latents == number of patches),
+    # a locality prior: each latent starts out reading, and each read-out reading, its neighbourhood.
+    latent_positions: Literal["none", "patch_grid"] = "none"
     encoder: TransformerConfig = field(default_factory=TransformerConfig)
     decoder: TransformerConfig = field(default_factory=TransformerConfig)
     mask_prob_max: float = 0.9  # MAE: per image p ~ U(0, mask_prob_max); 0 = no masking
@@ -245,6 +249,9 @@ class TrainConfig:
     time_budget_s: float | None = None
     precision: Literal["fp32", "bf16"] = "bf16"  # bf16 = torch.autocast around the forward
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto = cuda if available
+    # torch.compile (inductor) the training forward: fuses the many small elementwise ops
+    # (norms, RoPE, soft cap) that dominate on CPU; costs a one-off compile of minutes on 2 cores.
+    compile: bool = False
     eval_every: int = 200
     ckpt_every: int = 200
     log_every: int = 10

@@ -83,11 +83,14 @@ class Tokenizer(nn.Module):
         De, Dd = cfg.encoder.width, cfg.decoder.width
         P, N = self.num_patches, cfg.num_latents
 
+        if cfg.latent_positions == "patch_grid" and N != P:
+            raise ValueError(f"latent_positions='patch_grid' needs num_latents == patches ({P}), got {N}")
+        latent_grid = self.grid if cfg.latent_positions == "patch_grid" else None
         self.enc_layout = TokenLayout(
-            [("patches", P, self.grid), ("latents", N)],
+            [("patches", P, self.grid), ("latents", N, latent_grid)],
             attend={"patches": ["patches"], "latents": ["patches", "latents"]})
         self.dec_layout = TokenLayout(
-            [("latents", N), ("readout", P, self.grid)],
+            [("latents", N, latent_grid), ("readout", P, self.grid)],
             attend={"latents": ["latents"], "readout": ["readout", "latents"]})
 
         self.patch_embed = nn.Linear(patch_dim, De)

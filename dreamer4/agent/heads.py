@@ -237,11 +237,14 @@ class AgentModel(nn.Module):
         from dreamer4.train.checkpoint import load_checkpoint
 
         state = load_checkpoint(path)["model"]
-        missing, unexpected = self.dynamics.load_state_dict(state, strict=False)
-        missing = [k for k in missing if k != "agent_tokens_init"]
-        if missing or unexpected:
-            raise ValueError(f"{path}: not a dynamics checkpoint of this architecture "
-                             f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+        ours = self.dynamics.state_dict()
+        missing = [k for k in ours if k not in state and k != "agent_tokens_init"]
+        unexpected = [k for k in state if k not in ours]
+        shapes = [k for k in state if k in ours and state[k].shape != ours[k].shape]
+        if missing or unexpected or shapes:
+            raise ValueError(f"{path}: not a dynamics checkpoint of this architecture (missing {missing[:4]}, "
+                             f"unexpected {unexpected[:4]}, other shapes {shapes[:4]})")
+        self.dynamics.load_state_dict(state, strict=False)
 
 
 def load_agent(cfg: Config, path: str | Path, device: torch.device | str = "cpu") -> AgentModel:

@@ -224,7 +224,7 @@ class Contractor:
         self._sig, self._still = None, 0
         self._cost_t, self._cost = -1, None
         self._light, self._dusk, self._night = 1.0, False, False
-        self._health, self._hurt_t = 9, -100
+        self._health, self._hurt_t, self._food = 9, -100, 9
         self.goal = "start"  # name of the goal behind the last action (for inspection)
         self.replans = 0
 
@@ -399,36 +399,35 @@ class Contractor:
             self.goal = "survive:dodge"
             return d
         inv, night = s.inv, self._night
-        evening = self._dusk and s.world.daylight < 0.99
+        edge = not night and s.world.daylight < 0.99  # just before or after the night's rest
         # Leave a need once it is met.
         if self._need == "drink" and inv["drink"] >= 9:
             self._need = None
-        if self._need == "food" and inv["food"] >= 7:
-            self._need = None
-        if self._need == "rest" and not night and not s.sleeping and inv["health"] >= 8 \
+        if self._need == "food" and (inv["food"] >= 7 or inv["food"] > self._food + 2):
+            self._need = None  # full, or just ate a cow / plant
+        self._food = inv["food"]
+        if self._need == "rest" and not night and not s.sleeping and inv["health"] >= 6 \
                 and inv["energy"] >= 3:
             self._need = None
         # Critical thirst/hunger interrupt anything (at night only at the last moment: a
         # point of health lost to thirst is cheaper than a zombie's two); otherwise start a
-        # need when it is due.
+        # need when it is due, topping up before and after the night and when passing by.
         critical = 1 if night else 2
         if inv["drink"] <= critical and self._need != "drink":
             self._need = "drink"
         elif inv["food"] <= critical and self._need not in ("food", "drink"):
             self._need = "food"
+        elif inv["health"] <= 3 and self._need != "rest":
+            self._need = "rest"  # wounded: heal sealed in before anything that is not critical
         elif self._need is None and night:
             self._need = "rest"
         elif self._need is None:
-            if inv["drink"] <= 4 or (evening and not night and inv["drink"] <= 7):
+            if inv["drink"] <= 4 or (inv["drink"] <= 7 and (edge or self._close(s, "water", 3))):
                 self._need = "drink"
-            elif inv["food"] <= 4 or (evening and not night and inv["food"] <= 6):
+            elif inv["food"] <= 4 or (inv["food"] <= 6 and (edge or self._close_cow(s, 5))):
                 self._need = "food"
-            elif inv["energy"] <= 2 or inv["health"] <= 5:
+            elif inv["energy"] <= 2 or inv["health"] <= 3:
                 self._need = "rest"
-            elif inv["drink"] <= 7 and self._close(s, "water", 2):
-                self._need = "drink"
-            elif inv["food"] <= 6 and self._close_cow(s, 3):
-                self._need = "food"
         if self._need is None:
             return None
         self.goal = f"survive:{self._need}"

@@ -320,9 +320,9 @@ def run_cascade(
     cfg_profile: str,
     spec_path: str | Path,
     rows: Iterable[str] | None = None,
-    measure: Measure = DEFAULT_MEASURE,
+    measure: Measure | None = None,
     *,
-    stages: Iterable[Stage] = DEFAULT_STAGES,
+    stages: Iterable[Stage] | None = None,
     overrides: Iterable[str] = (),
     results_root: str | Path = "results",
     work_dir: str | Path | None = None,
@@ -331,9 +331,11 @@ def run_cascade(
     """Measure every (selected) row of the spec at profile `cfg_profile` that has no current
     result; return all selected rows' records in spec order. `overrides`: dotted config overrides
     applied to the profile config before the spec. `work_dir`: folder for the shared stages and the
-    rows' work folders (default `runs/<profile>/<experiment>`)."""
+    rows' work folders (default `runs/<profile>/<experiment>`). `measure` / `stages` None = the
+    module's `DEFAULT_MEASURE` / `DEFAULT_STAGES`, looked up at call time."""
     spec = load_spec(spec_path)
-    stages = tuple(stages)
+    measure = DEFAULT_MEASURE if measure is None else measure
+    stages = tuple(DEFAULT_STAGES if stages is None else stages)
     resolved = resolve(spec, cfg_profile, overrides)
     chosen = select(resolved, rows)
     label = f"{spec.experiment}/{cfg_profile}"

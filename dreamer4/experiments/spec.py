@@ -38,7 +38,7 @@ from typing import Any
 
 import yaml
 
-from dreamer4.config import Config, ConfigError, _closest, config_hash, load_config, merge, validate
+from dreamer4.config import PROFILES, Config, ConfigError, _closest, config_hash, load_config, merge, validate
 
 # Metrics a spec may declare (its table columns), and which direction is better.
 METRICS = {"train_step_s": "lower", "fps": "higher", "fvd": "lower"}
@@ -296,8 +296,6 @@ def load_spec(path: str | Path) -> Spec:
     profiles_data = data.get("profiles") or {}
     if not isinstance(profiles_data, dict):
         _fail(where, f"profiles must map profile names to overrides, got {profiles_data!r}")
-    from dreamer4.config import PROFILES
-
     profiles = {}
     for name, overrides in profiles_data.items():
         if name not in PROFILES:

@@ -117,9 +117,11 @@ def fit_tokenizer(cfg: Config, run_dir: str | Path, batches: BatchStream, holdou
     se, sd = tok.tokens_per_frame
     run = RunDir(run_dir)
 
+    loss_fn = torch.compile(tok.loss) if cfg.train.compile else tok.loss
+
     def step_fn(batch: dict) -> dict:
         frames = batch["image"].to(device, non_blocking=True)
-        terms = tok.loss(frames, perceptual, mask=True)
+        terms = loss_fn(frames, perceptual, mask=True)
         loss = weighted_sum(norm(terms), scales)
         B, T = frames.shape[:2]
         return {"loss": loss, **{k: v.detach() for k, v in terms.items()},

@@ -1,0 +1,414 @@
+"""Agent training: Phase 2 `train_agent` (BC + reward + dynamics) and Phase 3 `train_imagine`
+(imagination RL with PMPO); paper §3.3, §4.1 "Implementation". CLI: `dreamer4 train agent`,
+`dreamer4 train imagine`.
+
+Phase 2 (`train_agent`). `agent.world_model=true` (WM+BC): the pretrained dynamics model gains an
+agent slot and heads (`dreamer4.agent.heads.AgentModel`) and is finetuned on the paper's mixture —
+`agent.relevant_frac` (50%) of every batch drawn around a task event, the rest uniform. One
+student pass per batch, on the pretraining objective's noisy inputs (per-frame τ, d), gives both
+the world model's prediction and the agent features:
+    dynamics  the configured objective (`dreamer4.objectives`), only on the uniform items
+              (`frame_mask`), "to avoid optimistic generations";
+    bc        MTP −ln π(a_{t+n} | h_t), n = 1 … L, only on the relevant items (labelled actions);
+    reward    MTP symexp-twohot −ln p(r_{t+n} | h_t), n = 0 … L−1, on `agent.reward_items`;
+each divided by its running RMS (as in pretraining) and weighted by `agent.*_scale`.
+The reward target is the loader's `task_reward` (+1 where the item's task event fires).
+`agent.world_model=false` (BC): the same network randomly initialised, clean inputs (τ = 1, d = d_min),
+BC + reward only — "behavioural cloning from scratch" (with `agent.relevant_frac=1`: only the
+relevant subset, as the paper's BC rows). `agent.task_input=none` gives the no-task variants.
+
+Phase 3 (`train_imagine`). From a Phase 2 checkpoint: everything frozen except the policy and
+value heads; a frozen copy of the policy head is the PMPO prior. Every update draws
+`imagine.batch_size` dataset contexts of `imagine.context` frames (a mixture with
+`imagine.relevant_frac`), imagines `imagine.horizon` frames from each (one rollout per context,
+`dreamer4.agent.imagination.rollout`), and applies `imagination_loss` (PMPO + twohot value loss,
+in nats, not normalised: the paper notes the terms share one scale).
+
+Inputs are tokenizer latents: from a latent cache (`latents_dir`, the layout of
+`dreamer4.train.dynamics.latent_file`) when given, else encoded on the fly by the frozen tokenizer
+(`LatentBatches`; a window's first frame then has no tokenizer past, unlike a whole-episode cache).
+
+Run folders (`runs/<profile>/agent`, `runs/<profile>/imagine` by default): config.yaml,
+metrics.jsonl, checkpoints/last.pt (the `AgentModel` weights; resumable), results.json.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+from dreamer4.agent import losses as L
+from dreamer4.agent.heads import AgentModel, load_agent, num_params
+from dreamer4.agent.imagination import imagination_loss, rollout
+from dreamer4.agent.policy import observation_signal
+from dreamer4.config import Config, ConfigError, run_record
+from dreamer4.data.episodes import DatasetError
+from dreamer4.objectives import dynamics_loss
+from dreamer4.tokenizer import Tokenizer
+from dreamer4.train.checkpoint import load_model_weights
+from dreamer4.train.logging import RunDir, read_metrics
+from dreamer4.train.loop import RunningRMS, resolve_device, train_loop, weighted_sum
+from dreamer4.train.tokenizer import BatchStream
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def default_paths(cfg: Config) -> dict[str, Path]:
+    runs = cfg.path(cfg.runs_dir)
+    return {"tokenizer": runs / "tokenizer" / "checkpoints" / "last.pt",
+            "dynamics": runs / "dynamics" / "checkpoints" / "last.pt",
+            "agent": runs / "agent", "imagine": runs / "imagine", "latents": runs / "latents"}
+
+
+def load_tokenizer(cfg: Config, path: str | Path, device: torch.device | str = "cpu") -> Tokenizer:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no tokenizer checkpoint at {str(path)!r}; run `dreamer4 train tokenizer` first")
+    tok = Tokenizer(cfg.tokenizer)
+    load_model_weights(path, tok)
+    return tok.to(device).eval().requires_grad_(False)
+
+
+class LatentBatches:
+    """Random-access batches `fn(i)` of a `SequenceLoader` with `z` (B, T, N_b, D_b) float latents,
+    encoded by a frozen tokenizer (fp32, no grad) unless the loader already provides them."""
+
+    def __init__(self, loader, tokenizer: Tokenizer | None, device: torch.device | str = "cpu"):
+        self.loader, self.tokenizer, self.device = loader, tokenizer, torch.device(device)
+
+    def encode(self, batch: dict) -> dict:
+        if "z" not in batch:
+            if self.tokenizer is None:
+                raise ValueError("batches carry pixels but no tokenizer was given to encode them")
+            with torch.no_grad():
+                batch["z"] = self.tokenizer.encode(batch.pop("image").to(self.device)).float()
+        return batch
+
+    def __call__(self, index: int) -> dict:
+        return self.encode(self.loader.batch(index))
+
+
+def make_loader(cfg: Config, loader_cfg, split: str, data_dir: Path, latents_dir: Path | None):
+    """A pixel `SequenceLoader`, or a latent-cache loader when `latents_dir` holds a cache."""
+    from dreamer4.data.loader import SequenceLoader
+    from dreamer4.train.dynamics import latent_loader
+
+    if latents_dir is not None and Path(latents_dir).is_dir():
+        shape = (cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim)
+        return latent_loader(data_dir, latents_dir, loader_cfg, split, shape)
+    return SequenceLoader(data_dir, loader_cfg, split)
+
+
+def holdout_batch(cfg: Config, loader_cfg, data_dir: Path, latents_dir: Path | None, batches_fn) -> dict:
+    """A fixed holdout batch (batch 0 of the holdout split): event windows where the holdout has
+    any, uniform windows otherwise (a tiny holdout may hold no event)."""
+    base = dataclasses.replace(loader_cfg, long_every=0, length_schedule="alternating", single_image_frac=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            loader = make_loader(cfg, dataclasses.replace(base, relevant_frac=1.0), "holdout", data_dir, latents_dir)
+        except DatasetError:
+            loader = make_loader(cfg, dataclasses.replace(base, relevant_frac=0.0), "holdout", data_dir, latents_dir)
+    batch = batches_fn(loader.batch(0))
+    del loader
+    return batch
+
+
+# --------------------------------------------------------------------------- Phase 2 terms
+
+
+def _mtp_action(space, action, distances, valid):
+    """MTP targets of an action value (tensor or dict per component) and their mask."""
+    values = space.normalize(action)
+    out, mask = {}, None
+    for c in space.components:
+        t, m = L.mtp_targets(values[c.name], distances, valid)
+        out[c.name], mask = t, m
+    return (out if len(out) > 1 else out[space.components[0].name]), mask
+
+
+def agent_terms(model: AgentModel, h: torch.Tensor, batch: dict, cfg: Config) -> tuple[dict, dict]:
+    """BC and reward terms of `eq:bcrm` on features h (B, T, F) for one batch (see module doc)."""
+    heads, space = model.heads, model.space
+    B, T = h.shape[:2]
+    relevant = batch["relevant"].to(h.device).bool()
+    action = batch["action"]
+    action = {k: v.to(h.device) for k, v in action.items()} if isinstance(action, dict) else action.to(h.device)
+    valid = batch["action_mask"].to(h.device).bool()
+    targets, mask = _mtp_action(space, action, heads.policy.distances, valid)
+    mask = mask & relevant[:, None, None]
+    logits = heads.policy(h)  # (B, T, L, O)
+    bc = L.mtp_nll(heads.policy.log_prob(logits, targets), mask)
+
+    reward = batch["task_reward"].to(h.device).float()
+    r_targets, r_mask = L.mtp_targets(reward, heads.reward.distances)
+    if cfg.agent.reward_items == "relevant":
+        items = relevant
+    else:  # every item with temporal context (single images have none)
+        items = ~batch["single_image"].to(h.device).bool()
+    r_mask = r_mask & items[:, None, None]
+    r_logits = heads.reward(h)  # (B, T, L, K)
+    reward_term = L.mtp_nll(-L.twohot_nll(r_logits, r_targets, heads.bins), r_mask)
+
+    metrics = {"bc_items": mask[:, :, 0].any(1).float().sum(), "reward_items": r_mask[:, :, 0].any(1).float().sum()}
+    if len(space.components) == 1 and space.components[0].kind == "categorical":
+        m1 = mask[:, :, 0]
+        hit = (logits[:, :, 0].argmax(-1) == targets[:, :, 0]) & m1
+        metrics["bc_acc"] = hit.float().sum() / m1.float().sum().clamp_min(1.0)
+    with torch.no_grad():
+        pred = L.twohot_decode(r_logits[:, :, 0], heads.bins)  # distance 0
+        m0 = r_mask[:, :, 0]
+        metrics["reward_mae"] = ((pred - r_targets[:, :, 0]).abs() * m0).sum() / m0.float().sum().clamp_min(1.0)
+    return {"bc": bc, "reward": reward_term}, {k: v.detach() for k, v in metrics.items()}
+
+
+def phase2_scales(cfg: Config) -> dict[str, float]:
+    scales = {"bc": cfg.agent.bc_scale, "reward": cfg.agent.reward_scale}
+    if cfg.agent.world_model:
+        scales["dynamics"] = cfg.agent.dynamics_scale
+    return scales
+
+
+def agent_forward(model: AgentModel, batch: dict, cfg: Config, device: torch.device,
+                  generator: torch.Generator | None = None) -> tuple[dict, dict]:
+    """All Phase 2 terms and metrics of one batch (one student pass; see the module docstring)."""
+    z1 = batch["z"].to(device).float()
+    B, T = z1.shape[:2]
+    task = batch["task"].to(device)
+    action = batch["action"].to(device)
+    amask = batch["action_mask"].to(device)
+    single = batch["single_image"].to(device)
+    captured: dict[str, torch.Tensor] = {}
+
+    def f(z, tau, d):
+        out, h = model(z, tau, d, task, action, amask, single)
+        if "h" not in captured:  # the first pass is the student's (teacher passes follow, no grad)
+            captured["h"] = h
+        return out.pred.float()
+
+    terms, metrics = {}, {}
+    if cfg.agent.world_model:
+        uniform = ~batch["relevant"].to(device).bool()[:, None].expand(B, T)
+        out = dynamics_loss(f, z1, cfg.objective, generator=generator, frame_mask=uniform)
+        terms["dynamics"] = out.terms["dynamics"]
+        metrics.update(out.metrics)
+    else:  # BC from scratch: clean inputs
+        f(z1, torch.ones(B, T, device=device), torch.full((B, T), 1.0 / cfg.objective.k_max, device=device))
+    agent, more = agent_terms(model, captured["h"].float(), batch, cfg)
+    terms.update(agent)
+    metrics.update(more)
+    return terms, metrics
+
+
+@torch.no_grad()
+def evaluate_agent(model: AgentModel, holdout: dict, cfg: Config, device: torch.device) -> dict:
+    """Holdout BC / reward terms at the acting input level τ_obs (fixed noise), and the dynamics
+    objective with fixed (τ, d, noise) for the world-model variants."""
+    g = torch.Generator(device=device).manual_seed(cfg.seed + 1)
+    z1 = holdout["z"].to(device).float()
+    B, T = z1.shape[:2]
+    tau = torch.full((B, T), observation_signal(cfg), device=device)
+    z = z1 if float(tau[0, 0]) >= 1.0 else (1 - tau[..., None, None]) * torch.randn(
+        z1.shape, generator=g, device=device) + tau[..., None, None] * z1
+    d = torch.full((B, T), 1.0 / cfg.objective.k_max, device=device)
+    _, h = model(z, tau, d, holdout["task"].to(device), holdout["action"].to(device),
+                 holdout["action_mask"].to(device))
+    terms, metrics = agent_terms(model, h.float(), holdout, cfg)
+    result = {f"holdout_{k}": float(v) for k, v in {**terms, **metrics}.items()}
+    if cfg.agent.world_model:
+        batch = dict(holdout, relevant=torch.zeros(B, dtype=torch.bool))
+        t, _ = agent_forward(model, batch, cfg, device, generator=g)
+        result["holdout_dynamics"] = float(t["dynamics"])
+    return result
+
+
+# --------------------------------------------------------------------------- shared plumbing
+
+
+def _setup(cfg: Config):
+    device = resolve_device(cfg.train.device)
+    if cfg.train.threads is not None:
+        torch.set_num_threads(cfg.train.threads)
+    torch.manual_seed(cfg.seed)
+    return device
+
+
+def _summary(run: RunDir, summary: dict) -> dict:
+    train = read_metrics(run.metrics_path, "train")
+    steps_s = [r["step_s"] for r in train if "step_s" in r]
+    return {"steps": summary["step"], "train_time_s": summary["elapsed_s"], "stopped_by": summary["stopped_by"],
+            "train_step_s": statistics.median(steps_s) if steps_s else None,
+            "final": {k: v for k, v in summary["last_eval"].items() if k != "kind"},
+            "final_train": summary["last_train"],
+            "curve": [{k: e.get(k) for k in e if k != "kind"} for e in read_metrics(run.metrics_path, "eval")]}
+
+
+def _tokenizer_for(cfg: Config, tokenizer_ckpt, latents_dir, device):
+    if latents_dir is not None and Path(latents_dir).is_dir():
+        return None
+    return load_tokenizer(cfg, tokenizer_ckpt or default_paths(cfg)["tokenizer"], device)
+
+
+# --------------------------------------------------------------------------- Phase 2
+
+
+def fit_agent(cfg: Config, run_dir: str | Path, batches, holdout: dict, dynamics_ckpt: str | Path | None = None,
+              device: torch.device | None = None) -> dict:
+    """Phase 2 on any resumable iterator of batch dicts with `z` (see `train_agent`)."""
+    device = device or _setup(cfg)
+    model = AgentModel.from_config(cfg)
+    run = RunDir(run_dir)
+    if cfg.agent.world_model:
+        if dynamics_ckpt is None:
+            raise ConfigError("agent.world_model=true needs a pretrained dynamics checkpoint (dynamics_ckpt)")
+        if not run.last_ckpt.exists():
+            model.load_world_model(dynamics_ckpt)
+    model.to(device)
+    scales = phase2_scales(cfg)
+    norm = RunningRMS(tuple(scales), rate=cfg.objective.loss_rms_rate).to(device)
+
+    def step_fn(batch: dict) -> dict:
+        terms, metrics = agent_forward(model, batch, cfg, device)
+        loss = weighted_sum(norm(terms), scales)
+        B, T = batch["z"].shape[:2]
+        return {"loss": loss, **{k: v.detach() for k, v in terms.items()}, **metrics, "seq_len": T,
+                "tokens": B * T * model.dynamics.tokens_per_frame}
+
+    summary = train_loop(cfg, run, model, step_fn, batches, lambda: evaluate_agent(model, holdout, cfg, device),
+                         extra_modules={"loss_norm": norm}, device=device, desc="agent")
+    record = run_record(cfg)
+    record.update({"kind": "agent", "world_model": cfg.agent.world_model, "task_input": cfg.agent.task_input,
+                   "params": num_params(model), "head_params": num_params(model.heads),
+                   "init_from": str(dynamics_ckpt) if cfg.agent.world_model else None,
+                   "loss_rms": norm.rms(), **_summary(run, summary)})
+    run.finish(record)
+    return record
+
+
+def train_agent(cfg: Config, run_dir: str | Path | None = None, data_dir: str | Path | None = None,
+                tokenizer_ckpt: str | Path | None = None, dynamics_ckpt: str | Path | None = None,
+                latents_dir: str | Path | None = None) -> dict:
+    """`dreamer4 train agent`: Phase 2 (BC + reward [+ dynamics]) on the dataset at `data_dir`."""
+    paths = default_paths(cfg)
+    run_dir = Path(run_dir) if run_dir is not None else paths["agent"]
+    data_dir = Path(data_dir) if data_dir is not None else cfg.path(cfg.data_dir)
+    device = _setup(cfg)
+    lc = dataclasses.replace(cfg.loader, relevant_frac=cfg.agent.relevant_frac)
+    if not cfg.agent.world_model:
+        lc = dataclasses.replace(lc, single_image_frac=0.0)  # no dynamics loss: nothing uses single images
+    tok = _tokenizer_for(cfg, tokenizer_ckpt, latents_dir, device)
+    train = make_loader(cfg, lc, "train", data_dir, latents_dir)
+    enc = LatentBatches(train, tok, device)
+    holdout = holdout_batch(cfg, lc, data_dir, latents_dir, enc.encode)
+    dyn = None
+    if cfg.agent.world_model:
+        dyn = Path(dynamics_ckpt) if dynamics_ckpt is not None else paths["dynamics"]
+        if not dyn.is_file():
+            raise FileNotFoundError(f"no dynamics checkpoint at {str(dyn)!r}; run `dreamer4 train dynamics` first "
+                                    f"(or agent.world_model=false for BC from scratch)")
+    record = fit_agent(cfg, run_dir, BatchStream(enc), holdout, dynamics_ckpt=dyn, device=device)
+    final = record["final"]
+    print(f"agent: {record['steps']} steps in {record['train_time_s']:.0f}s; holdout BC nll "
+          f"{final.get('holdout_bc', float('nan')):.3f} (acc {final.get('holdout_bc_acc', float('nan')):.3f}), "
+          f"reward nll {final.get('holdout_reward', float('nan')):.4f} → {run_dir}/results.json")
+    return record
+
+
+# --------------------------------------------------------------------------- Phase 3
+
+
+def check_imagine(cfg: Config) -> None:
+    C = cfg.dynamics.transformer.context
+    if cfg.imagine.context > C - 1:
+        raise ConfigError(f"imagine.context={cfg.imagine.context} must be ≤ C − 1 = {C - 1} "
+                          f"(dynamics.transformer.context={C}; the window includes the frame being generated)")
+    if not cfg.agent.world_model:
+        raise ConfigError("imagination training needs a world model (agent.world_model=true)")
+
+
+def freeze_for_imagination(model: AgentModel) -> None:
+    """Only the policy and value heads learn in Phase 3."""
+    model.requires_grad_(False)
+    model.heads.policy.requires_grad_(True)
+    model.heads.value.requires_grad_(True)
+
+
+@torch.no_grad()
+def evaluate_imagine(model: AgentModel, prior, holdout: dict, cfg: Config, device: torch.device) -> dict:
+    """Rollouts from fixed holdout contexts with a fixed generator: imagined return, reward, PMPO stats."""
+    g = torch.Generator(device=device).manual_seed(cfg.seed + 2)
+    Tc = cfg.imagine.context
+    out = rollout(model, cfg.objective, cfg.sampling, holdout["z"][:, :Tc].to(device).float(),
+                  holdout["task"].to(device), cfg.imagine.horizon, context_action=holdout["action"][:, :Tc].to(device),
+                  context_mask=holdout["action_mask"][:, :Tc].to(device), generator=g)
+    loss = imagination_loss(model, prior, out["features"], out["action"], cfg.agent)
+    return {f"holdout_{k}": float(v) for k, v in {**loss.terms, **loss.metrics}.items()}
+
+
+def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent_ckpt: str | Path,
+                device: torch.device | None = None) -> dict:
+    """Phase 3 on any resumable iterator of context batches (dicts with `z`, `action`,
+    `action_mask`, `task`; `imagine.context` frames each)."""
+    check_imagine(cfg)
+    device = device or _setup(cfg)
+    model = load_agent(cfg, agent_ckpt, device)
+    freeze_for_imagination(model)
+    prior = copy.deepcopy(model.heads.policy).requires_grad_(False).eval()
+    scales = {"policy": 1.0, "value": 1.0}  # imagine.{policy,value}_scale are applied in the loss
+    ic = cfg.imagine
+
+    def step_fn(batch: dict) -> dict:
+        model.dynamics.eval()
+        out = rollout(model, cfg.objective, cfg.sampling, batch["z"].to(device).float(), batch["task"].to(device),
+                      ic.horizon, context_action=batch["action"].to(device),
+                      context_mask=batch["action_mask"].to(device))
+        loss = imagination_loss(model, prior, out["features"], out["action"], cfg.agent, ic.policy_scale,
+                                ic.value_scale)
+        B = batch["z"].shape[0]
+        return {"loss": weighted_sum(loss.terms, scales), **{k: v.detach() for k, v in loss.terms.items()},
+                **loss.metrics, "tokens": B * ic.horizon * model.dynamics.tokens_per_frame}
+
+    summary = train_loop(cfg, run := RunDir(run_dir), model, step_fn, contexts,
+                         lambda: evaluate_imagine(model, prior, holdout, cfg, device),
+                         extra_modules={"prior": prior}, device=device, desc="imagine")
+    record = run_record(cfg)
+    record.update({"kind": "imagine", "init_from": str(agent_ckpt), "params": num_params(model),
+                   "trained_params": sum(p.numel() for p in model.parameters() if p.requires_grad),
+                   **_summary(run, summary)})
+    run.finish(record)
+    return record
+
+
+def train_imagine(cfg: Config, run_dir: str | Path | None = None, agent_ckpt: str | Path | None = None,
+                  data_dir: str | Path | None = None, tokenizer_ckpt: str | Path | None = None,
+                  latents_dir: str | Path | None = None) -> dict:
+    """`dreamer4 train imagine`: Phase 3 from the Phase 2 checkpoint `agent_ckpt`."""
+    check_imagine(cfg)
+    paths = default_paths(cfg)
+    run_dir = Path(run_dir) if run_dir is not None else paths["imagine"]
+    agent_ckpt = Path(agent_ckpt) if agent_ckpt is not None else paths["agent"] / "checkpoints" / "last.pt"
+    if not agent_ckpt.is_file():
+        raise FileNotFoundError(f"no agent checkpoint at {str(agent_ckpt)!r}; run `dreamer4 train agent` first")
+    data_dir = Path(data_dir) if data_dir is not None else cfg.path(cfg.data_dir)
+    device = _setup(cfg)
+    ic = cfg.imagine
+    lc = dataclasses.replace(cfg.loader, batch_size=ic.batch_size, seq_len=ic.context, long_every=0,
+                             length_schedule="alternating", single_image_frac=0.0, relevant_frac=ic.relevant_frac)
+    tok = _tokenizer_for(cfg, tokenizer_ckpt, latents_dir, device)
+    train = make_loader(cfg, lc, "train", data_dir, latents_dir)
+    enc = LatentBatches(train, tok, device)
+    holdout = holdout_batch(cfg, lc, data_dir, latents_dir, enc.encode)
+    t0 = time.perf_counter()
+    record = fit_imagine(cfg, run_dir, BatchStream(enc), holdout, agent_ckpt, device=device)
+    final = record["final"]
+    print(f"imagine: {record['steps']} steps in {time.perf_counter() - t0:.0f}s; holdout imagined return "
+          f"{final.get('holdout_return', float('nan')):.4f}, KL to prior {final.get('holdout_kl', float('nan')):.4f} "
+          f"→ {run_dir}/results.json")
+    return record

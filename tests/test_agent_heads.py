@@ -1,0 +1,259 @@
+"""Agent tokens and heads: isolation, MTP alignment, distributions, loading, rollouts, acting."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from dreamer4.actions import get_action_space
+from dreamer4.agent.heads import AgentModel, PolicyHead, TaskEmbedding
+from dreamer4.agent.imagination import imagination_loss, rollout
+from dreamer4.agent.policy import PixelPolicy, observation_signal
+from dreamer4.config import load_config
+from dreamer4.dynamics import DynamicsModel
+from dreamer4.envs.tasks import AGENT_TASKS
+from dreamer4.tokenizer import Tokenizer
+from dreamer4.train.agent import _mtp_action, agent_forward, agent_terms, freeze_for_imagination
+from dreamer4.train.checkpoint import save_checkpoint
+
+
+def smoke_cfg(*overrides):
+    return load_config("smoke", overrides=["train.precision=fp32", *overrides])
+
+
+def model_for(cfg, seed=0):
+    torch.manual_seed(seed)
+    model = AgentModel.from_config(cfg).eval()
+    with torch.no_grad():  # non-trivial weights everywhere (some output layers start at zero)
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.2)
+    return model
+
+
+def batch_inputs(cfg, B=3, T=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    z = torch.rand(B, T, cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim, generator=g) * 2 - 1
+    tau = torch.randint(0, 64, (B, T), generator=g) / 64
+    d = 1 / 2 ** torch.randint(0, 7, (B, T), generator=g).float()
+    a = torch.randint(0, 17, (B, T), generator=g)
+    return z, tau, d, a, torch.ones(B, T, dtype=torch.bool)
+
+
+# --------------------------------------------------------------------------- isolation
+
+
+def test_world_model_predictions_do_not_depend_on_the_task():
+    cfg = smoke_cfg("agent.tokens=2")
+    model = model_for(cfg)
+    z, tau, d, a, m = batch_inputs(cfg)
+    out1, h1 = model(z, tau, d, torch.tensor([0, 1, 2]), a, m)
+    out2, h2 = model(z, tau, d, torch.tensor([5, 9, 21]), a, m)
+    assert torch.equal(out1.pred, out2.pred)  # bit-identical: nothing attends to agent tokens
+    assert h1.shape == (3, 5, 2 * cfg.dynamics.transformer.width)
+    assert not torch.allclose(h1, h2)  # ... while the agent itself reads its task
+    # with a KV cache too: stream frame by frame under two tasks
+    preds = []
+    for task in (torch.tensor([0, 1, 2]), torch.tensor([3, 4, 5])):
+        cache = model.dynamics.init_cache(3)
+        with torch.no_grad():
+            preds.append(torch.cat([model(z[:, t:t + 1], tau[:, t:t + 1], d[:, t:t + 1], task, a[:, t:t + 1],
+                                          m[:, t:t + 1], cache=cache, write=True)[0].pred for t in range(5)], 1))
+    assert torch.equal(preds[0], preds[1])
+
+
+def test_no_task_variant_ignores_the_task():
+    emb = TaskEmbedding(len(AGENT_TASKS), 2, 8, task_input="none")
+    out = emb(torch.arange(len(AGENT_TASKS)))
+    assert out.shape == (len(AGENT_TASKS), 2, 8)
+    assert torch.equal(out, out[:1].expand_as(out))
+    onehot = TaskEmbedding(len(AGENT_TASKS), 2, 8)
+    assert not torch.allclose(onehot(torch.tensor([0])), onehot(torch.tensor([1])))
+    with pytest.raises(ValueError, match="task id"):
+        onehot(torch.tensor([len(AGENT_TASKS)]))
+
+
+# --------------------------------------------------------------------------- MTP alignment
+
+
+def test_heads_targets_are_action_and_reward_at_t_plus_n():
+    cfg = smoke_cfg("agent.mtp=3")
+    model = model_for(cfg)
+    B, T = 2, 7
+    action = (torch.arange(T) * 3 + 1)[None].repeat(B, 1) % 17
+    valid = torch.ones(B, T, dtype=torch.bool)
+    tgt, mask = _mtp_action(model.space, action, model.heads.policy.distances, valid)
+    assert model.heads.policy.distances == (1, 2, 3) and model.heads.reward.distances == (0, 1, 2)
+    for t in range(T):
+        for l, n in enumerate((1, 2, 3)):
+            assert bool(mask[0, t, l]) == (t + n < T)
+            if t + n < T:
+                assert int(tgt[0, t, l]) == int(action[0, t + n])
+
+
+def test_trained_mtp_heads_predict_step_t_plus_n():
+    """Features that say only 'this is step t' (one-hot t): the distance-n output layer can only fit
+    the action at t + n if the targets are aligned that way."""
+    cfg = smoke_cfg("agent.mtp=3", "agent.head_hidden=64")
+    torch.manual_seed(0)
+    model = AgentModel.from_config(cfg)
+    T, F = 9, model.heads.policy.trunk[0].weight.shape[0]
+    h = torch.zeros(1, T, F)
+    h[0, torch.arange(T), torch.arange(T)] = 3.0
+    action = ((torch.arange(T) * 5 + 2) % 17)[None]
+    reward = (torch.arange(T) % 3 == 0).float()[None]
+    batch = {"relevant": torch.tensor([True]), "action": action, "action_mask": torch.ones(1, T, dtype=torch.bool),
+             "task_reward": reward, "single_image": torch.tensor([False])}
+    opt = torch.optim.Adam(model.heads.parameters(), lr=2e-2)
+    for _ in range(120):
+        terms, _ = agent_terms(model, h, batch, cfg)
+        opt.zero_grad()
+        (terms["bc"] + terms["reward"]).backward()
+        opt.step()
+    with torch.no_grad():
+        pred = model.heads.policy(h)[0].argmax(-1)  # (T, L)
+        rew = model.heads.reward(h)[0]  # (T, L, K)
+        from dreamer4.agent.losses import twohot_decode
+        rew = twohot_decode(rew, model.heads.bins)
+    for t in range(T):
+        for l, n in enumerate((1, 2, 3)):
+            if t + n < T:
+                assert int(pred[t, l]) == int(action[0, t + n])
+        for l, n in enumerate((0, 1, 2)):
+            if t + n < T:
+                assert abs(float(rew[t, l]) - float(reward[0, t + n])) < 0.15
+
+
+def test_phase2_masks_bc_on_relevant_dynamics_on_uniform():
+    cfg = smoke_cfg()
+    model = model_for(cfg)
+    z, _, _, a, m = batch_inputs(cfg, B=2, T=4)
+    base = {"z": z, "action": a, "action_mask": m, "task": torch.tensor([0, 1]),
+            "task_reward": torch.ones(2, 4), "single_image": torch.zeros(2, dtype=torch.bool)}
+    terms, metrics = agent_forward(model, dict(base, relevant=torch.zeros(2, dtype=torch.bool)), cfg, torch.device("cpu"))
+    assert float(terms["bc"]) == 0.0 and float(metrics["bc_items"]) == 0 and float(terms["dynamics"]) > 0
+    terms, metrics = agent_forward(model, dict(base, relevant=torch.ones(2, dtype=torch.bool)), cfg, torch.device("cpu"))
+    assert float(terms["dynamics"]) == 0.0 and float(terms["bc"]) > 0 and float(metrics["bc_items"]) == 2
+    scratch = smoke_cfg("agent.world_model=false")
+    terms, _ = agent_forward(model, dict(base, relevant=torch.ones(2, dtype=torch.bool)), scratch, torch.device("cpu"))
+    assert set(terms) == {"bc", "reward"}
+
+
+# --------------------------------------------------------------------------- distributions
+
+
+@pytest.mark.parametrize("space", ["crafter", "keyboard_mouse"])
+def test_policy_distribution_math(space):
+    torch.manual_seed(0)
+    head = PolicyHead(get_action_space(space), 16, 32, 1, (1, 2))
+    h = torch.randn(4, 3, 16)
+    logits = head(h)
+    O = 17 if space == "crafter" else 23 + 121
+    assert logits.shape == (4, 3, 2, O)
+    g = torch.Generator().manual_seed(0)
+    a = head.sample(logits, generator=g)
+    lp = head.log_prob(logits, a)
+    assert lp.shape == (4, 3, 2) and bool((lp <= 0).all())
+    assert torch.allclose(head.kl(logits, logits), torch.zeros(4, 3, 2), atol=1e-6)
+    assert bool((head.kl(logits, logits.flip(0)) >= -1e-6).all())
+    if space == "keyboard_mouse":
+        assert set(a) == {"keys", "mouse"} and a["keys"].shape == (4, 3, 2, 23)
+        assert int(a["mouse"].max()) < 121 and set(a["keys"].unique().tolist()) <= {0, 1}
+    else:
+        assert int(a.max()) < 17
+        # sampling follows the softmax: empirical frequencies over many draws
+        many = head.sample(logits[:1, :1, :1].expand(20000, 1, 1, O), generator=g)
+        freq = torch.bincount(many.flatten(), minlength=17).float() / 20000
+        assert torch.allclose(freq, torch.softmax(logits[0, 0, 0], -1), atol=0.02)
+
+
+def test_reward_and_value_heads_start_at_zero():
+    cfg = smoke_cfg()
+    torch.manual_seed(0)
+    model = AgentModel.from_config(cfg)
+    h = torch.randn(2, 3, model.heads.policy.trunk[0].weight.shape[0])
+    assert torch.allclose(model.heads.reward_now(h), torch.zeros(2, 3), atol=1e-6)
+
+
+# --------------------------------------------------------------------------- loading, imagination, acting
+
+
+def test_world_model_checkpoint_loads_into_the_agent(tmp_path):
+    cfg = smoke_cfg()
+    torch.manual_seed(1)
+    dyn = DynamicsModel.from_config(cfg)  # pretrained without an agent slot
+    save_checkpoint(tmp_path / "dyn.pt", step=0, model=dyn)
+    agent = AgentModel.from_config(cfg)
+    agent.load_world_model(tmp_path / "dyn.pt")
+    assert torch.equal(agent.dynamics.spatial_in.weight, dyn.spatial_in.weight)
+    z, tau, d, a, m = batch_inputs(cfg)
+    with torch.no_grad():  # same predictions as the pretrained model: the agent slot changes nothing
+        torch.testing.assert_close(agent(z, tau, d, torch.zeros(3, dtype=torch.long), a, m)[0].pred,
+                                   dyn(z, tau, d, a, m).pred, rtol=1e-5, atol=1e-6)
+    other = smoke_cfg("dynamics.spatial_tokens=2")
+    with pytest.raises(ValueError, match="not a dynamics checkpoint"):
+        AgentModel.from_config(other).load_world_model(tmp_path / "dyn.pt")
+
+
+def test_rollout_and_imagination_update_touch_only_policy_and_value():
+    cfg = smoke_cfg()
+    model = model_for(cfg)
+    freeze_for_imagination(model)
+    import copy
+    prior = copy.deepcopy(model.heads.policy).requires_grad_(False)
+    z = torch.rand(2, 2, cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim) * 2 - 1
+    task = torch.tensor([0, 4])
+    runs = [rollout(model, cfg.objective, cfg.sampling, z, task, 3, generator=torch.Generator().manual_seed(7))
+            for _ in range(2)]
+    assert runs[0]["features"].shape == (2, 4, cfg.dynamics.transformer.width)
+    assert runs[0]["action"].shape == (2, 3) and runs[0]["z"].shape == (2, 3, 8, 8)
+    assert torch.equal(runs[0]["features"], runs[1]["features"]) and torch.equal(runs[0]["action"], runs[1]["action"])
+    loss = imagination_loss(model, prior, runs[0]["features"], runs[0]["action"], cfg.agent)
+    assert set(loss.terms) == {"policy", "value"}
+    sum(loss.terms.values()).backward()
+    grads = {n for n, p in model.named_parameters() if p.grad is not None}
+    assert grads and all(n.startswith(("heads.policy.", "heads.value.")) for n in grads)
+    assert any(n.startswith("heads.value.") for n in grads) and any(n.startswith("heads.policy.") for n in grads)
+    assert all(p.grad is None for p in prior.parameters())
+
+
+def test_pixel_policy_streaming_equals_the_full_pass():
+    """Acting with both KV caches gives the agent features of one full pass over the episode."""
+    cfg = smoke_cfg("agent.world_model=false")  # clean inputs (τ = 1): no corruption noise
+    assert observation_signal(cfg) == 1.0
+    torch.manual_seed(0)
+    tok = Tokenizer(cfg.tokenizer).eval()
+    agent = model_for(cfg)
+    N, T = 2, 6  # T > both contexts (4): the sliding windows are exercised
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (N, T, 64, 64, 3), dtype=np.uint8)
+    task = np.array([3, 7])
+    policy = PixelPolicy(tok, agent, signal=1.0, seed=0)
+    policy.reset(N)
+    feats, actions = [], []
+    for t in range(T):
+        feats.append(policy.features(frames[:, t], task))
+        policy.prev = torch.as_tensor(rng.integers(0, 17, N))  # the action that leads to frame t + 1
+        actions.append(policy.prev)
+    with torch.no_grad():
+        z = tok.encode(torch.as_tensor(frames))
+        a = torch.stack([torch.zeros(N, dtype=torch.long)] + actions[:-1], 1)
+        mask = torch.ones(N, T, dtype=torch.bool)
+        mask[:, 0] = False
+        _, h = agent(z, torch.ones(N, T), torch.full((N, T), 1 / 64), torch.as_tensor(task), a, mask)
+    torch.testing.assert_close(torch.stack(feats, 1), h, rtol=1e-4, atol=1e-4)
+
+
+def test_pixel_policy_is_deterministic_per_seed():
+    cfg = smoke_cfg()
+    torch.manual_seed(0)
+    tok = Tokenizer(cfg.tokenizer).eval()
+    agent = model_for(cfg)
+    frames = np.random.default_rng(1).integers(0, 256, (5, 3, 64, 64, 3), dtype=np.uint8)
+    outs = []
+    for seed in (0, 0, 1):
+        policy = PixelPolicy.from_config(cfg, tok, agent, seed=seed)
+        policy.reset(3)
+        outs.append(np.stack([policy.act(frames[t], np.array([0, 1, 2])) for t in range(5)]))
+    assert np.array_equal(outs[0], outs[1]) and outs[0].shape == (5, 3)
+    assert outs[0].min() >= 0 and outs[0].max() < 17

@@ -1,0 +1,135 @@
+"""Agent loss math vs hand computation: symlog/symexp, twohot, MTP alignment, λ-returns, PMPO."""
+
+import math
+
+import pytest
+import torch
+
+from dreamer4.agent import losses as L
+
+
+def test_symlog_symexp_values_and_inverse():
+    x = torch.tensor([-1e4, -20.0, -1.0, 0.0, 0.5, 3.0, 1e6], dtype=torch.float64)
+    expected = torch.tensor([-math.log(1e4 + 1), -math.log(21), -math.log(2), 0.0, math.log(1.5), math.log(4),
+                             math.log(1e6 + 1)], dtype=torch.float64)
+    torch.testing.assert_close(L.symlog(x), expected)
+    torch.testing.assert_close(L.symexp(L.symlog(x)), x)
+
+
+def test_twohot_encode_by_hand():
+    bins = L.twohot_bins(5, 2.0)  # symlog space: -2, -1, 0, 1, 2
+    torch.testing.assert_close(bins, torch.tensor([-2.0, -1.0, 0.0, 1.0, 2.0]))
+    x = L.symexp(torch.tensor([0.25, -1.5, 1.0, 5.0, -9.0]))  # symlog values 0.25, -1.5, 1, clip 2, clip -2
+    w = L.twohot_encode(x, bins)
+    expected = torch.tensor([[0, 0, 0.75, 0.25, 0], [0.5, 0.5, 0, 0, 0], [0, 0, 0, 1.0, 0],
+                             [0, 0, 0, 0, 1.0], [1.0, 0, 0, 0, 0]])
+    torch.testing.assert_close(w, expected)
+    assert torch.allclose(w.sum(-1), torch.ones(5))
+
+
+def test_twohot_round_trip_inside_the_range():
+    bins = L.twohot_bins(255, 20.0)
+    x = torch.cat([torch.linspace(-1000, 1000, 101), torch.tensor([0.0, 1e-3, -0.7, 12345.0])])
+    w = L.twohot_encode(x, bins)
+    # a distribution that puts exactly those weights on the bins decodes back to x
+    logits = torch.log(w.clamp_min(1e-30))
+    torch.testing.assert_close(L.twohot_decode(logits, bins), x, rtol=1e-4, atol=1e-4)
+    # Σ w_k b_k = symlog(x)
+    torch.testing.assert_close((w * bins).sum(-1), L.symlog(x), rtol=1e-5, atol=1e-6)
+
+
+def test_twohot_nll_is_cross_entropy_to_twohot():
+    bins = L.twohot_bins(5, 2.0)
+    logits = torch.tensor([[0.1, -0.3, 2.0, 0.5, -1.0]])
+    x = L.symexp(torch.tensor([0.25]))
+    logp = torch.log_softmax(logits, -1)[0]
+    expected = -(0.75 * logp[2] + 0.25 * logp[3])
+    torch.testing.assert_close(L.twohot_nll(logits, x, bins), expected[None])
+
+
+def test_mtp_targets_align_distance_n_with_step_t_plus_n():
+    B, T = 2, 6
+    x = torch.arange(B * T).view(B, T) * 10  # value = 10·(b·T + t)
+    valid = torch.ones(B, T, dtype=torch.bool)
+    valid[1, 4] = False
+    for distances in (L.policy_distances(3), L.reward_distances(3)):
+        tgt, mask = L.mtp_targets(x, distances, valid)
+        assert tgt.shape == mask.shape == (B, T, 3)
+        for b in range(B):
+            for t in range(T):
+                for l, n in enumerate(distances):
+                    inside = t + n < T
+                    assert bool(mask[b, t, l]) == (inside and bool(valid[b, t + n])), (b, t, n)
+                    if inside:
+                        assert int(tgt[b, t, l]) == 10 * (b * T + t + n)
+    assert L.policy_distances(8) == tuple(range(1, 9)) and L.reward_distances(8) == tuple(range(8))
+
+
+def test_mtp_nll_masked_mean():
+    logp = torch.tensor([[[-1.0, -2.0], [-3.0, -4.0]]])
+    mask = torch.tensor([[[True, False], [True, True]]])
+    torch.testing.assert_close(L.mtp_nll(logp, mask), torch.tensor((1 + 3 + 4) / 3))
+    assert float(L.mtp_nll(logp, torch.zeros_like(mask))) == 0.0
+
+
+def test_lambda_returns_by_hand():
+    g, lam = 0.9, 0.5
+    r = torch.tensor([[9.0, 1.0, 2.0, 3.0]])  # r[0] is never used
+    v = torch.tensor([[0.5, 1.5, 2.5, 4.0]])
+    c = torch.tensor([[1.0, 1.0, 0.0, 1.0]])  # s_2 terminal
+    R3 = 4.0
+    R2 = 3.0 + g * 1.0 * ((1 - lam) * 4.0 + lam * R3)
+    R1 = 2.0 + g * 0.0 * ((1 - lam) * 2.5 + lam * R2)
+    R0 = 1.0 + g * 1.0 * ((1 - lam) * 1.5 + lam * R1)
+    torch.testing.assert_close(L.lambda_returns(r, v, c, g, lam), torch.tensor([[R0, R1, R2]]))
+    # λ = 1: discounted reward sum + bootstrap; λ = 0: one-step TD targets
+    ones = torch.ones_like(c)
+    torch.testing.assert_close(L.lambda_returns(r, v, ones, g, 1.0)[:, 0],
+                               torch.tensor([1 + g * 2 + g ** 2 * 3 + g ** 3 * 4.0]))
+    torch.testing.assert_close(L.lambda_returns(r, v, ones, g, 0.0), r[:, 1:] + g * v[:, 1:])
+
+
+def test_pmpo_sets_means_and_reverse_kl_by_hand():
+    logp = torch.tensor([-1.0, -2.0, -3.0, -4.0, -5.0], requires_grad=True)
+    adv = torch.tensor([0.5, -0.1, 0.0, -2.0, -3.0])  # A ≥ 0 → D+: {0, 2}; D−: {1, 3, 4}
+    kl = torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5])
+    terms, metrics = L.pmpo_loss(logp, adv, kl, alpha=0.5, beta=0.3)
+    torch.testing.assert_close(terms["pmpo_neg"], torch.tensor(0.5 * (-2 - 4 - 5) / 3))
+    torch.testing.assert_close(terms["pmpo_pos"], torch.tensor(-0.5 * (-1 - 3) / 2))
+    torch.testing.assert_close(terms["prior_kl"], torch.tensor(0.3 * 1.5 / 5))
+    torch.testing.assert_close(metrics["pos_frac"], torch.tensor(0.4))
+    sum(terms.values()).backward()
+    # separate means: each positive state gets −α/|D+|, each negative +(1 − α)/|D−|, magnitudes ignored
+    torch.testing.assert_close(logp.grad, torch.tensor([-0.25, 0.5 / 3, -0.25, 0.5 / 3, 0.5 / 3]))
+    # an empty set contributes 0 (and no NaN)
+    terms, _ = L.pmpo_loss(logp.detach(), torch.ones(5), kl, 0.5, 0.3)
+    assert float(terms["pmpo_neg"]) == 0.0 and math.isfinite(float(terms["pmpo_pos"]))
+
+
+def test_distribution_math():
+    lp, lq = torch.tensor([1.0, 0.0, -1.0]), torch.tensor([0.0, 0.5, 0.0])
+    p, q = torch.softmax(lp, -1), torch.softmax(lq, -1)
+    torch.testing.assert_close(L.categorical_kl(lp, lq), (p * (p / q).log()).sum())
+    torch.testing.assert_close(L.categorical_log_prob(lp, torch.tensor(2)), p[2].log())
+    # vectorized binary: a sum over independent bits
+    a, b = torch.tensor([0.3, -1.2]), torch.tensor([1.0, 0.0])
+    pa, pb = torch.sigmoid(a), torch.sigmoid(b)
+    kl = (pa * (pa / pb).log() + (1 - pa) * ((1 - pa) / (1 - pb)).log()).sum()
+    torch.testing.assert_close(L.bernoulli_kl(a, b), kl)
+    torch.testing.assert_close(L.bernoulli_log_prob(a, torch.tensor([1, 0])), pa[0].log() + (1 - pa[1]).log())
+    # the reverse KL is asymmetric: KL[π ‖ prior] ≠ KL[prior ‖ π]
+    assert not torch.allclose(L.categorical_kl(lp, lq), L.categorical_kl(lq, lp))
+
+
+def test_value_loss_targets_are_detached():
+    bins = L.twohot_bins(11, 5.0)
+    logits = torch.zeros(2, 3, 11, requires_grad=True)
+    ret = torch.randn(2, 3, requires_grad=True)
+    L.value_loss(logits, ret, bins).backward()
+    assert ret.grad is None and logits.grad is not None
+
+
+@pytest.mark.parametrize("bad", [1, 0])
+def test_twohot_bins_need_two(bad):
+    with pytest.raises(ValueError):
+        L.twohot_bins(bad, 1.0)

@@ -1,0 +1,194 @@
+"""The cascade runner: per-row result files, skip-and-resume, shared stages, metric contract.
+
+A fake measure stands in for training: its numbers are a function of the row's config plus a draw
+from torch's RNG (so the runner's per-row seeding is what makes a resumed run equal an
+uninterrupted one)."""
+
+import json
+
+import pytest
+import torch
+
+from dreamer4.cli import main
+from dreamer4.config import REPO_ROOT
+from dreamer4.experiments.cascade import (
+    MeasureError,
+    Placeholder,
+    Stage,
+    placeholder_measure,
+    result_path,
+    run_cascade,
+)
+from dreamer4.experiments.spec import load_spec
+
+CASCADE = REPO_ROOT / "ablations" / "cascade.yaml"
+NFE = REPO_ROOT / "ablations" / "nfe.yaml"
+
+
+class FakeMeasure:
+    def __init__(self, fail_at=None):
+        self.calls, self.fail_at = [], fail_at
+
+    def __call__(self, row, shared, out_dir):
+        if row.id == self.fail_at:
+            raise KeyboardInterrupt(f"killed during {row.id}")
+        self.calls.append(row.id)
+        shared["progress"]("train", 0.5)
+        c = row.config
+        noise = torch.rand(()).item()  # depends on the runner's seeding
+        steps = c.sampling.steps
+        return {"train_step_s": 0.1 * c.dynamics.spatial_tokens + noise, "fps": 100.0 / (steps + 1),
+                "fvd": 300.0 / (1 + row.index) + noise, "fvd_chunks": 8, "fvd_extractor": "fake-i3d",
+                "shared": sorted(k for k in shared if k != "progress")}
+
+
+def stage_counter(calls):
+    def run(cfg, shared, work_dir):
+        calls.append(cfg.profile)
+        return "dataset-handle"
+
+    return (Stage("data", run, ("collect", "tokenizer")),)
+
+
+def metrics_of(root, spec, ids):
+    out = {}
+    for rid in ids:
+        rec = json.loads(result_path(root, spec, "smoke", rid).read_text())
+        out[rid] = (rec["metrics"], rec["config_hash"], rec["spec"]["version"])
+    return out
+
+
+def test_run_writes_one_self_describing_file_per_row(tmp_path):
+    calls, log = [], []
+    measure = FakeMeasure()
+    records = run_cascade("smoke", CASCADE, rows=["df", "k4"], measure=measure, stages=stage_counter(calls),
+                          results_root=tmp_path / "results", work_dir=tmp_path / "work", log=log.append)
+    assert [r["row"]["id"] for r in records] == ["df", "k4"] and measure.calls == ["df", "k4"]
+    assert calls == ["smoke"]  # the shared stage ran once
+    rec = json.loads((tmp_path / "results/ablations/smoke/df.json").read_text())
+    assert rec["metrics"]["shared"] == ["data"]
+    assert rec["spec"] == {"path": "ablations/cascade.yaml", "version": 1}
+    assert rec["config"]["sampling"]["steps"] == 64 and len(rec["config_hash"]) == 12
+    assert rec["row"]["name"] == "Diffusion Forcing Transformer" and rec["row"]["parent"] is None
+    assert rec["row"]["diff"]["sampling.steps"] == [2, 64]
+    assert rec["paper"] == {"train_step_s": 9.8, "fps": 0.8, "fvd": 306}
+    assert "git_commit" in rec["code_version"] and "machine" in rec["provenance"]
+    assert not list((tmp_path / "results").rglob("*.tmp"))
+    text = "\n".join(log)
+    assert "row 1/2 df (Diffusion Forcing Transformer): start" in text
+    assert "train 50%" in text and "ETA" in text
+
+
+def test_interrupted_run_resumes_and_matches_an_uninterrupted_one(tmp_path):
+    spec = load_spec(CASCADE)
+    full = FakeMeasure()
+    run_cascade("smoke", CASCADE, measure=full, stages=(), results_root=tmp_path / "a", work_dir=tmp_path / "w",
+                log=lambda s: None)
+    assert full.calls == list(spec.ids)
+
+    killed = FakeMeasure(fail_at="alt_lengths")  # row 7 of 13
+    with pytest.raises(KeyboardInterrupt):
+        run_cascade("smoke", CASCADE, measure=killed, stages=(), results_root=tmp_path / "b",
+                    work_dir=tmp_path / "w", log=lambda s: None)
+    done = sorted(p.stem for p in (tmp_path / "b/ablations/smoke").glob("*.json"))
+    assert done == sorted(spec.ids[:6])
+
+    resumed = FakeMeasure()
+    run_cascade("smoke", CASCADE, measure=resumed, stages=(), results_root=tmp_path / "b", work_dir=tmp_path / "w",
+                log=lambda s: None)
+    assert resumed.calls == list(spec.ids[6:])  # finished rows were not re-measured
+    assert metrics_of(tmp_path / "b", spec, spec.ids) == metrics_of(tmp_path / "a", spec, spec.ids)
+
+    again, log = FakeMeasure(), []
+    run_cascade("smoke", CASCADE, measure=again, stages=stage_counter(calls := []), results_root=tmp_path / "b",
+                log=log.append)
+    assert again.calls == [] and calls == []  # nothing to do: not even the shared stages run
+    assert "nothing to do" in log[-1]
+
+
+def test_config_or_version_changes_re_measure(tmp_path):
+    root = tmp_path / "r"
+    kw = dict(stages=(), results_root=root, work_dir=tmp_path / "w", log=lambda s: None)
+    run_cascade("smoke", CASCADE, rows=["df", "k4"], measure=FakeMeasure(), **kw)
+    m = FakeMeasure()
+    run_cascade("smoke", CASCADE, rows=["df", "k4"], measure=m, overrides=["optim.lr=0.001"], **kw)
+    assert m.calls == ["df", "k4"]  # every row's config hash changed
+    bumped = tmp_path / "cascade_v2.yaml"
+    bumped.write_text(CASCADE.read_text().replace("version: 1", "version: 2", 1))
+    m = FakeMeasure()
+    run_cascade("smoke", bumped, rows=["k4"], measure=m, overrides=["optim.lr=0.001"], **kw)
+    assert m.calls == ["k4"]
+    assert json.loads((root / "ablations/smoke/k4.json").read_text())["spec"]["version"] == 2
+
+
+def test_placeholders_refuse_before_any_work(tmp_path):
+    calls = []
+    with pytest.raises(NotImplementedError, match="cascade measurement issue"):
+        run_cascade("smoke", CASCADE, rows=["df"], measure=placeholder_measure, stages=stage_counter(calls),
+                    results_root=tmp_path, log=lambda s: None)
+    stages = stage_counter(calls) + (Stage("bc", Placeholder("stage bc", "issue X"), ()),)
+    with pytest.raises(NotImplementedError, match="stage bc is not implemented yet: provided by issue X"):
+        run_cascade("smoke", CASCADE, rows=["df"], measure=FakeMeasure(), stages=stages, results_root=tmp_path,
+                    log=lambda s: None)
+    assert calls == [] and not list(tmp_path.rglob("*.json"))
+
+
+def test_bad_metrics_write_nothing(tmp_path):
+    def no_n(row, shared, out_dir):
+        return {"train_step_s": 1.0, "fps": 2.0, "fvd": 3.0, "fvd_extractor": "x"}
+
+    with pytest.raises(MeasureError, match="fvd_chunks"):
+        run_cascade("smoke", CASCADE, rows=["df"], measure=no_n, stages=(), results_root=tmp_path,
+                    work_dir=tmp_path / "w", log=lambda s: None)
+    with pytest.raises(MeasureError, match="'fps' must be a finite number"):
+        run_cascade("smoke", CASCADE, rows=["df"], measure=lambda *a: {**no_n(*a), "fvd_chunks": 4, "fps": float("nan")},
+                    stages=(), results_root=tmp_path, work_dir=tmp_path / "w", log=lambda s: None)
+    assert not list(tmp_path.rglob("*.json"))
+
+
+def test_shared_stage_sections_must_agree_across_rows(tmp_path):
+    stages = (Stage("data", lambda *a: None, ("sampling",)),)  # rows differ in sampling.steps
+    with pytest.raises(MeasureError, match=r"shared stage 'data'.*sampling.steps"):
+        run_cascade("smoke", CASCADE, rows=["df", "k4"], measure=FakeMeasure(), stages=stages,
+                    results_root=tmp_path, log=lambda s: None)
+
+
+def test_sweep_spec_measures_each_row_once_with_all_points(tmp_path):
+    def measure(row, shared, out_dir):
+        return {"sweep": [{"value": p.value, "fvd": 100.0 / p.config.sampling.steps, "fvd_chunks": 4,
+                           "fvd_extractor": "fake"} for p in row.sweep]}
+
+    records = run_cascade("smoke", NFE, measure=measure, stages=(), results_root=tmp_path, work_dir=tmp_path / "w",
+                          log=lambda s: None)
+    assert [r["row"]["id"] for r in records] == ["shortcut_forcing", "diffusion_forcing"]
+    assert records[0]["sweep"] == {"key": "sampling.steps", "values": [1, 2, 4, 8, 16, 32, 64]}
+    with pytest.raises(MeasureError, match="sweep values"):
+        run_cascade("smoke", NFE, measure=lambda r, s, o: {"sweep": measure(r, s, o)["sweep"][:3]}, stages=(),
+                    results_root=tmp_path / "x", work_dir=tmp_path / "w", log=lambda s: None)
+
+
+def test_cli_cascade_run_with_a_plugged_measure_then_table(tmp_path, capsys, monkeypatch):
+    import sys
+    import types
+
+    mod = types.ModuleType("fake_measure_mod")
+    mod.measure = FakeMeasure()
+    monkeypatch.setitem(sys.modules, "fake_measure_mod", mod)
+    monkeypatch.setattr("dreamer4.experiments.cascade.DEFAULT_STAGES", ())
+    results = str(tmp_path / "results")
+    monkeypatch.chdir(tmp_path)  # rows' work folders go to ./runs
+    assert main(["cascade", "run", "--profile", "smoke", "--rows", "df,k4", "--rows", "shortcut",
+                 "--results", results, "--measure", "fake_measure_mod:measure"]) == 0
+    assert mod.measure.calls == ["df", "k4", "shortcut"]
+    assert main(["cascade", "table", "--profile", "smoke", "--results", results]) == 0
+    out = capsys.readouterr().out
+    assert "| + Shortcut model |" in out and "| + X-Prediction | — |" in out
+    for name in ("table.md", "table.csv", "table.tex", "claims.md"):
+        assert (tmp_path / "results/ablations/smoke" / name).is_file()
+
+
+def test_cli_cascade_run_placeholder_exits_3(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["cascade", "run", "--profile", "smoke", "--rows", "df", "--results", str(tmp_path)])
+    assert e.value.code == 3
+    assert "not implemented yet" in capsys.readouterr().err
