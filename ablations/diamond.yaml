@@ -3,36 +3,47 @@
 # Declarative: rows name the agents and how each is trained; `dreamer4/experiments/diamond.py`
 # trains what is missing (dataset, tokenizer, world model, Phase 2 / Phase 3 runs), plays every
 # row on the same unseen worlds from pixels only, and writes results/diamond/<profile>/.
-# Overrides are dotted config keys applied on top of --profile: the spec's `overrides` for every
-# row, then the row's `from` row's, then the row's own, then the command line's.
+# Overrides are dotted config keys applied on top of --profile: `base` for every row, then the
+# `from` row's overrides, then the row's own, then the command line's (rows are not cumulative).
+# Row ids name the result files (results/diamond/<profile>/<id>.json) and the claims' rows.
 # Bump `version` whenever the protocol changes (result files record it).
-name: diamond
 version: 1
-overrides: {}
+experiment: diamond
+description: >-
+  Offline diamond challenge on Crafter: behavioural cloning from scratch and on the world model, with
+  and without task input, and imagination training (Dreamer 4), from pixels on unseen worlds.
+base: {}
 rows:
-  - name: Random
+  - id: random
+    name: Random
     kind: random            # uniform random actions: the floor
-  - name: Contractor
+  - id: contractor
+    name: Contractor
     kind: contractor        # the scripted demonstrator that recorded the dataset (plans over world state)
-  - name: BC (notask)
-    kind: agent             # Phase 2 only
+  - id: bc_notask
+    name: BC (notask)
+    kind: agent             # Phase 2 only; BC from scratch trains on the relevant sequences only
     paper: BC (notask)
     overrides: {agent.world_model: false, agent.task_input: none, agent.relevant_frac: 1.0}
-  - name: BC
+  - id: bc
+    name: BC
     kind: agent
     paper: BC
     overrides: {agent.world_model: false, agent.relevant_frac: 1.0}
-  - name: WM+BC (notask)
-    kind: agent
+  - id: wm_bc_notask
+    name: WM+BC (notask)
+    kind: agent             # the pretrained world model finetuned with BC + reward + dynamics losses
     paper: WM+BC (notask)
     overrides: {agent.task_input: none}
-  - name: WM+BC
+  - id: wm_bc
+    name: WM+BC
     kind: agent
     paper: WM+BC
-  - name: Dreamer 4
-    kind: imagine           # Phase 3 from the `from` row's Phase 2 checkpoint
+  - id: dreamer4
+    name: Dreamer 4
+    kind: imagine           # Phase 3 (imagination RL) from the `from` row's Phase 2 checkpoint
     paper: Dreamer 4
-    from: WM+BC
+    from: wm_bc
 # Claims of §4.1 checked on our numbers. `success`: mean over episodes of the fraction of the listed
 # milestones reached; `speed`: mean steps-to-milestone on the listed milestones both rows reach in at
 # least diamond.min_success of their episodes. Verdict from z = difference / standard error:
@@ -40,23 +51,23 @@ rows:
 claims:
   - name: WM+BC > BC on later milestones
     kind: success
-    better: WM+BC
-    worse: BC
+    better: wm_bc
+    worse: bc
     milestones: [cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
   - name: WM+BC (notask) > BC (notask) on later milestones
     kind: success
-    better: WM+BC (notask)
-    worse: BC (notask)
+    better: wm_bc_notask
+    worse: bc_notask
     milestones: [cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
   - name: Dreamer 4 > WM+BC in success
     kind: success
-    better: Dreamer 4
-    worse: WM+BC
+    better: dreamer4
+    worse: wm_bc
     milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
   - name: Dreamer 4 faster than WM+BC
     kind: speed
-    better: Dreamer 4
-    worse: WM+BC
+    better: dreamer4
+    worse: wm_bc
     milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
 # The paper's numbers (Minecraft, 1000 episodes of 60 minutes), shown beside ours as references only.
 # Rows keyed by milestone (envs.tasks.MILESTONES) in each table's own order; null = "---".

@@ -17,7 +17,9 @@ snapped to the K_max grid, 10% noise), the level their imagination rollouts and 
 context frames use (the model never trains at τ = 1: the shortcut grid stops at 1 − d_min). The BC-
 from-scratch baseline trains on clean inputs and reads them clean (τ = 1). Context frames enter at
 d = d_min, as in the sampler. The corruption noise and the action sampling use the policy's own
-seeded generator, so (seed, frames) → actions is deterministic.
+seeded generator, so (seed, frames) → actions is deterministic. Precision: `train.precision` (bf16
+autocast halves the small profile's acting cost, dominated by the tokenizer encoder; one stream
+keeps one precision, as the KV cache requires).
 
 Tasks may change between steps (the prompt ladder); the agent tokens of past frames in the cache keep
 the task they were written with, the current frame gets the current one.
@@ -31,6 +33,7 @@ import torch
 from dreamer4.agent.heads import AgentModel
 from dreamer4.objectives import corrupt
 from dreamer4.sampling import snap_signal
+from dreamer4.train.loop import autocast
 
 
 def observation_signal(cfg) -> float:
@@ -44,9 +47,9 @@ class PixelPolicy:
     """`act(frames, tasks) -> actions` for N envs in lockstep; `reset(N)` at the episodes' start."""
 
     def __init__(self, tokenizer, agent: AgentModel, signal: float, seed: int = 0, greedy: bool = False,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", precision: str = "fp32"):
         self.tokenizer, self.agent = tokenizer.eval(), agent.eval()
-        self.signal, self.seed, self.greedy = float(signal), int(seed), greedy
+        self.signal, self.seed, self.greedy, self.precision = float(signal), int(seed), greedy, precision
         self.device = torch.device(device)
         self.d_min = 1.0 / agent.dynamics.k_max
         agent.dynamics.tau_index(torch.tensor([self.signal]))  # must be on the K_max grid
@@ -55,7 +58,7 @@ class PixelPolicy:
     @classmethod
     def from_config(cls, cfg, tokenizer, agent: AgentModel, seed: int = 0, device="cpu") -> PixelPolicy:
         return cls(tokenizer, agent, observation_signal(cfg), seed=seed, greedy=not cfg.diamond.sample,
-                   device=device)
+                   device=device, precision=cfg.train.precision)
 
     def reset(self, n: int, seed: int | None = None) -> None:
         """Start n new episodes (empty caches, no previous action)."""
@@ -92,7 +95,8 @@ class PixelPolicy:
     def act(self, frames: np.ndarray, tasks: np.ndarray):
         """Frames (N, H, W, 3) uint8 and task ids (N,) → actions (N,) int64 numpy (Crafter) or a dict
         of numpy arrays per component."""
-        h = self.features(frames, tasks)
+        with autocast(self.precision, self.device):
+            h = self.features(frames, tasks).float()
         action = self.agent.heads.policy.sample(self.agent.heads.act_logits(h), generator=self.generator,
                                                 greedy=self.greedy)
         self.prev = action

@@ -222,7 +222,8 @@ class Contractor:
         self._wander: tuple | None = None
         self._ach_total = 0
         self._sig, self._still = None, 0
-        self._cost_t, self._cost = -1, None
+        self._cost_key, self._cost = None, None
+        self._zone_t, self._zone, self._safe = -1, None, False
         self._light, self._dusk, self._night = 1.0, False, False
         self._health, self._hurt_t, self._food = 9, -100, 9
         self.goal = "start"  # name of the goal behind the last action (for inspection)
@@ -297,13 +298,21 @@ class Contractor:
             a = self._side_craft(s)  # one step, and a sword pays for itself in the next fight
             if a is not None:
                 return a
-        for name, fn in (("survive", self._survive), ("progress", self._progress),
-                         ("wander", self._wander_goal)):
-            a = fn(s)
-            if a is not None and a != _HERE:
-                if not self.goal.startswith(name):
-                    self.goal = name
-                return a
+        # At night, everything but critical needs and sheltering keeps to cells away from
+        # grassy chunks (where zombies spawn); with no such work left, rest sealed in.
+        self._safe = self._night
+        try:
+            steps = [("survive", self._survive), ("progress", self._progress)]
+            steps.append(("survive:rest", self._rest) if self._night else
+                         ("wander", self._wander_goal))
+            for name, fn in steps:
+                a = fn(s)
+                if a is not None and a != _HERE:
+                    if not self.goal.startswith(name):
+                        self.goal = name
+                    return a
+        finally:
+            self._safe = False
         self.goal = "idle"
         return NOOP
 
@@ -406,20 +415,20 @@ class Contractor:
         if self._need == "food" and (inv["food"] >= 7 or inv["food"] > self._food + 2):
             self._need = None  # full, or just ate a cow / plant
         self._food = inv["food"]
-        if self._need == "rest" and not night and not s.sleeping and inv["health"] >= 6 \
-                and inv["energy"] >= 3:
+        if self._need == "rest" and not s.sleeping and inv["health"] >= (7 if night else 6) \
+                and inv["energy"] >= (9 if night else 3):
             self._need = None
         # Critical thirst/hunger interrupt anything (at night only at the last moment: a
         # point of health lost to thirst is cheaper than a zombie's two); otherwise start a
         # need when it is due, topping up before and after the night and when passing by.
         critical = 1 if night else 2
-        if inv["drink"] <= critical and self._need != "drink":
-            self._need = "drink"
-        elif inv["food"] <= critical and self._need not in ("food", "drink"):
-            self._need = "food"
-        elif inv["health"] <= 3 and self._need != "rest":
+        if inv["drink"] <= critical:
+            self._need, self._safe = "drink", False
+        elif inv["food"] <= critical:
+            self._need, self._safe = "food", False
+        elif inv["health"] <= 3:
             self._need = "rest"  # wounded: heal sealed in before anything that is not critical
-        elif self._need is None and night:
+        elif self._need is None and night and (inv["energy"] <= 5 or inv["health"] <= 6):
             self._need = "rest"
         elif self._need is None:
             if inv["drink"] <= 4 or (inv["drink"] <= 7 and (edge or self._close(s, "water", 3))):
@@ -458,6 +467,7 @@ class Contractor:
 
     def _rest(self, s: _Snap):
         """Sleep (or wait, at full energy) sealed in a pocket; find or dig one first."""
+        self._safe = False
         if self._script:
             a = self._run_script(s)
             if a is not None:
@@ -768,9 +778,27 @@ class Contractor:
         return any(s.inside(x + dx, y + dy) and s.mat[x + dx, y + dy] == lava
                    for dx, dy in ((0, 0),) + _DIRS)
 
+    def _zombie_zone(self, s: _Snap) -> np.ndarray:
+        """Cells within 4 steps of a chunk with ≥ 50 grass cells: where zombies spawn
+        (`crafter.Env._balance_chunk`) and whence they chase."""
+        if self._zone_t + 10 > self._t and self._zone is not None:
+            return self._zone
+        cs = s.world._chunk_size
+        W, H = s.mat.shape
+        nx, ny = -(-W // cs[0]), -(-H // cs[1])
+        grass = np.zeros((nx * cs[0], ny * cs[1]), np.int32)
+        grass[:W, :H] = s.mat == self._ids["grass"]
+        counts = grass.reshape(nx, cs[0], ny, cs[1]).sum(axis=(1, 3))
+        zone = np.repeat(np.repeat(counts >= 50, cs[0], 0), cs[1], 1)[:W, :H]
+        for _ in range(4):
+            zone = _dilate4(zone)
+        self._zone_t, self._zone = self._t, zone
+        return zone
+
     def _costmap(self, s: _Snap) -> list:
-        """Entry cost of every cell (flat list), for this step's tools and creatures."""
-        if self._cost_t == self._t:
+        """Entry cost of every cell (flat list), for this step's tools and creatures; in
+        night mode (`self._safe`) the zombie zone is closed."""
+        if self._cost_key == (self._t, self._safe):
             return self._cost
         ids = self._ids
         lut = np.full(256, INF)
@@ -796,7 +824,9 @@ class Contractor:
                     cost[x, max(y - 5, 0): y + 6] += 2.0
             elif isinstance(o, objects.Cow):
                 cost[x, y] += 3.0
-        self._cost_t, self._cost = self._t, cost.ravel().tolist()
+        if self._safe:
+            cost[self._zombie_zone(s)] = INF
+        self._cost_key, self._cost = (self._t, self._safe), cost.ravel().tolist()
         return self._cost
 
     def _interact(self, s: _Snap, key: tuple, target: np.ndarray, action: int):
@@ -822,6 +852,7 @@ class Contractor:
         """Next action along a cached path to any cell of `goal`; `_HERE` if on one."""
         if goal[s.x, s.y]:
             return _HERE
+        key = key + (self._safe,)
         p = self._plan
         if p is not None and p.key == key and self._t - p.born < _PLAN_AGE \
                 and goal.flat[p.path[-1]]:

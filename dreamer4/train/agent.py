@@ -51,7 +51,6 @@ from dreamer4.config import Config, ConfigError, run_record
 from dreamer4.data.episodes import DatasetError
 from dreamer4.objectives import dynamics_loss
 from dreamer4.tokenizer import Tokenizer
-from dreamer4.train.checkpoint import load_model_weights
 from dreamer4.train.logging import RunDir, read_metrics
 from dreamer4.train.loop import RunningRMS, resolve_device, train_loop, weighted_sum
 from dreamer4.train.tokenizer import BatchStream
@@ -62,18 +61,16 @@ from dreamer4.train.tokenizer import BatchStream
 
 def default_paths(cfg: Config) -> dict[str, Path]:
     runs = cfg.path(cfg.runs_dir)
-    return {"tokenizer": runs / "tokenizer" / "checkpoints" / "last.pt",
-            "dynamics": runs / "dynamics" / "checkpoints" / "last.pt",
+    return {"tokenizer": runs / "tokenizer", "dynamics": runs / "dynamics" / "checkpoints" / "last.pt",
             "agent": runs / "agent", "imagine": runs / "imagine", "latents": runs / "latents"}
 
 
-def load_tokenizer(cfg: Config, path: str | Path, device: torch.device | str = "cpu") -> Tokenizer:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no tokenizer checkpoint at {str(path)!r}; run `dreamer4 train tokenizer` first")
-    tok = Tokenizer(cfg.tokenizer)
-    load_model_weights(path, tok)
-    return tok.to(device).eval().requires_grad_(False)
+def load_tokenizer(cfg: Config, run_dir: str | Path, device: torch.device | str = "cpu") -> Tokenizer:
+    """The frozen tokenizer of a tokenizer run folder (`dreamer4.train.encode.load_tokenizer`: its
+    stored config must equal `cfg.tokenizer`)."""
+    from dreamer4.train.encode import load_tokenizer as load
+
+    return load(run_dir, cfg, device)[0].requires_grad_(False)
 
 
 class LatentBatches:
@@ -96,11 +93,12 @@ class LatentBatches:
 
 
 def make_loader(cfg: Config, loader_cfg, split: str, data_dir: Path, latents_dir: Path | None):
-    """A pixel `SequenceLoader`, or a latent-cache loader when `latents_dir` holds a cache."""
+    """A latent-cache loader (`dreamer4.train.dynamics.latent_loader`) or, without a cache, a pixel
+    `SequenceLoader`."""
     from dreamer4.data.loader import SequenceLoader
     from dreamer4.train.dynamics import latent_loader
 
-    if latents_dir is not None and Path(latents_dir).is_dir():
+    if latents_dir is not None:
         shape = (cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim)
         return latent_loader(data_dir, latents_dir, loader_cfg, split, shape)
     return SequenceLoader(data_dir, loader_cfg, split)
@@ -250,10 +248,14 @@ def _summary(run: RunDir, summary: dict) -> dict:
             "curve": [{k: e.get(k) for k in e if k != "kind"} for e in read_metrics(run.metrics_path, "eval")]}
 
 
-def _tokenizer_for(cfg: Config, tokenizer_ckpt, latents_dir, device):
-    if latents_dir is not None and Path(latents_dir).is_dir():
-        return None
-    return load_tokenizer(cfg, tokenizer_ckpt or default_paths(cfg)["tokenizer"], device)
+def _inputs(cfg: Config, tokenizer_dir, latents_dir, device) -> tuple[Tokenizer | None, Path | None]:
+    """Latent cache (given, or `<runs_dir>/latents` when it exists) or else the tokenizer to encode with."""
+    latents = Path(latents_dir) if latents_dir is not None else default_paths(cfg)["latents"]
+    if latents.is_dir():
+        return None, latents
+    if latents_dir is not None:
+        raise FileNotFoundError(f"no latent cache at {str(latents)!r}; run `dreamer4 encode` first")
+    return load_tokenizer(cfg, tokenizer_dir or default_paths(cfg)["tokenizer"], device), None
 
 
 # --------------------------------------------------------------------------- Phase 2
@@ -293,9 +295,11 @@ def fit_agent(cfg: Config, run_dir: str | Path, batches, holdout: dict, dynamics
 
 
 def train_agent(cfg: Config, run_dir: str | Path | None = None, data_dir: str | Path | None = None,
-                tokenizer_ckpt: str | Path | None = None, dynamics_ckpt: str | Path | None = None,
+                tokenizer_dir: str | Path | None = None, dynamics_ckpt: str | Path | None = None,
                 latents_dir: str | Path | None = None) -> dict:
-    """`dreamer4 train agent`: Phase 2 (BC + reward [+ dynamics]) on the dataset at `data_dir`."""
+    """`dreamer4 train agent`: Phase 2 (BC + reward [+ dynamics]) on the dataset at `data_dir`.
+    Inputs: the latent cache `latents_dir` (default `<runs_dir>/latents` if it exists), else frames
+    encoded on the fly by the tokenizer of `tokenizer_dir` (default `<runs_dir>/tokenizer`)."""
     paths = default_paths(cfg)
     run_dir = Path(run_dir) if run_dir is not None else paths["agent"]
     data_dir = Path(data_dir) if data_dir is not None else cfg.path(cfg.data_dir)
@@ -303,7 +307,7 @@ def train_agent(cfg: Config, run_dir: str | Path | None = None, data_dir: str | 
     lc = dataclasses.replace(cfg.loader, relevant_frac=cfg.agent.relevant_frac)
     if not cfg.agent.world_model:
         lc = dataclasses.replace(lc, single_image_frac=0.0)  # no dynamics loss: nothing uses single images
-    tok = _tokenizer_for(cfg, tokenizer_ckpt, latents_dir, device)
+    tok, latents_dir = _inputs(cfg, tokenizer_dir, latents_dir, device)
     train = make_loader(cfg, lc, "train", data_dir, latents_dir)
     enc = LatentBatches(train, tok, device)
     holdout = holdout_batch(cfg, lc, data_dir, latents_dir, enc.encode)
@@ -375,7 +379,8 @@ def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent
         return {"loss": weighted_sum(loss.terms, scales), **{k: v.detach() for k, v in loss.terms.items()},
                 **loss.metrics, "tokens": B * ic.horizon * model.dynamics.tokens_per_frame}
 
-    summary = train_loop(cfg, run := RunDir(run_dir), model, step_fn, contexts,
+    run = RunDir(run_dir)
+    summary = train_loop(cfg, run, model, step_fn, contexts,
                          lambda: evaluate_imagine(model, prior, holdout, cfg, device),
                          extra_modules={"prior": prior}, device=device, desc="imagine")
     record = run_record(cfg)
@@ -387,9 +392,10 @@ def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent
 
 
 def train_imagine(cfg: Config, run_dir: str | Path | None = None, agent_ckpt: str | Path | None = None,
-                  data_dir: str | Path | None = None, tokenizer_ckpt: str | Path | None = None,
+                  data_dir: str | Path | None = None, tokenizer_dir: str | Path | None = None,
                   latents_dir: str | Path | None = None) -> dict:
-    """`dreamer4 train imagine`: Phase 3 from the Phase 2 checkpoint `agent_ckpt`."""
+    """`dreamer4 train imagine`: Phase 3 from the Phase 2 checkpoint `agent_ckpt` (default
+    `<runs_dir>/agent/checkpoints/last.pt`); inputs as `train_agent`'s."""
     check_imagine(cfg)
     paths = default_paths(cfg)
     run_dir = Path(run_dir) if run_dir is not None else paths["imagine"]
@@ -401,7 +407,7 @@ def train_imagine(cfg: Config, run_dir: str | Path | None = None, agent_ckpt: st
     ic = cfg.imagine
     lc = dataclasses.replace(cfg.loader, batch_size=ic.batch_size, seq_len=ic.context, long_every=0,
                              length_schedule="alternating", single_image_frac=0.0, relevant_frac=ic.relevant_frac)
-    tok = _tokenizer_for(cfg, tokenizer_ckpt, latents_dir, device)
+    tok, latents_dir = _inputs(cfg, tokenizer_dir, latents_dir, device)
     train = make_loader(cfg, lc, "train", data_dir, latents_dir)
     enc = LatentBatches(train, tok, device)
     holdout = holdout_batch(cfg, lc, data_dir, latents_dir, enc.encode)

@@ -1,0 +1,127 @@
+# Action generalization (the paper's §4.3, fig:actgen), as data.
+#
+# Read by `dreamer4.experiments.actgen` (format: docs/actgen.md). The generic part has the shape of
+# every spec (docs/cascade.md): `version`, `experiment`, `base`, `profiles` and an ordered list of
+# `rows`, each row's overrides applied on top of the previous row (cumulative). Resolution, per
+# profile: profile config → `base` → `profiles.<profile>` → row 1 → row 2 → …
+# Three keys are this experiment's own:
+#   tokenizer  `train.*` overrides for the one shared tokenizer (its own budget; rows' `train.*`
+#              is the dynamics models' budget)
+#   protocol   how every model is evaluated (per-profile values under `protocol.profiles`)
+#   panels     the two halves of fig:actgen: which rows, evaluated on which holdout domain,
+#              normalised between which zero (no actions) and full (all actions) rows
+#
+# Every model trains on the same videos (both domains, the same tokenizer, the same latents); rows
+# may change only `loader.action_label_frac` and `loader.action_label_domains` (checked), so a
+# difference between two rows is a difference in action labels alone. Labels go to the *first*
+# episodes in dataset order (`dreamer4.data.loader`: the paper's "first in sequential order of the
+# dataset"), never a random subset. Hours are frames: a fraction f of the 2541 hours is the prefix
+# of episodes holding the nearest to f of the train frames; what was realised is recorded per row.
+#
+# Bump `version` when the measurement protocol changes in a way `protocol` does not capture.
+version: 1
+experiment: actgen
+description: >-
+  Action generalization (fig:actgen): PSNR/SSIM of 16-step action-conditioned generations from
+  holdout contexts, for models trained on all videos with action labels for the first 0, 10, 100,
+  1000 or 2541 of 2541 "hours", and for a model with actions only in the overworld evaluated on the
+  nether; normalised between the no-action (0%) and all-action (100%) models.
+metrics: [psnr, ssim]
+
+base:
+  # Its own dataset: videos of both domains (the cascade's data/<profile> holds overworld only, and
+  # its tokenizer must not change because this experiment adds nether episodes).
+  data_dir: data/{profile}-actgen
+
+profiles:
+  # small: 2 × 80 episodes of 400 steps (≈ 64k frames, the cascade's data size) → 144 train
+  # episodes, so the 10-hour point (0.39%) still labels one episode (a prefix needs > 127 equal
+  # episodes to be non-empty at 10/2541). Six dynamics models × 5 min.
+  small:
+    collect.episodes: 80
+    collect.length: 400
+    train.time_budget_s: 300
+
+tokenizer:
+  profiles:
+    small:
+      train.time_budget_s: 600
+
+protocol:
+  horizon: 16     # generated frames per window (paper: 16-step generations)
+  context: null   # context frames; null = the dynamics context C − 1 (paper: 320 frames)
+  windows: 64     # N holdout windows per evaluation domain, evenly spread over the holdout episodes
+  batch: 64       # windows generated at once
+  seed: 0         # generation noise; the same noise for every model (paired comparison)
+  bootstrap: 2000 # paired bootstrap resamples over windows (table time)
+  sigma: 2.0      # a gap m100 − m0 below sigma bootstrap standard errors is "not resolved"
+  profiles:
+    smoke: {windows: 4, bootstrap: 200}
+    gpu: {windows: 256}
+    paper: {windows: 1024}
+
+rows:
+  # paper: the paper's own numbers. `hours` = hours of labelled video of the 2541 (null where the
+  # experiment is not an amount); `psnr_rel` / `ssim_rel` = % of the way from the no-action to the
+  # all-action model, as the text of §4.3 states them. The figure's values are not in the LaTeX
+  # source (its image is empty there), so only the numbers the text states are stored; the
+  # 1000-hour point is stated nowhere in the text (null). 0 and 100 are the references' values by
+  # definition of the normalisation.
+  - id: actions_0h
+    name: No actions (0 h)
+    overrides:
+      loader.action_label_frac: 0.0
+    paper: {hours: 0, psnr_rel: 0, ssim_rel: 0}
+    note: "the normalisation's zero (paper: 0% by definition)"
+
+  - id: actions_10h
+    name: 10 of 2541 h of actions
+    overrides:
+      loader.action_label_frac: 0.003935458480913026  # = 10/2541
+    paper: {hours: 10, psnr_rel: 53, ssim_rel: 75}
+    note: '§4.3: "With only 10 hours of actions, Dreamer 4 achieves 53% PSNR and 75% SSIM"'
+
+  - id: actions_100h
+    name: 100 of 2541 h of actions
+    overrides:
+      loader.action_label_frac: 0.03935458480913026  # = 100/2541
+    paper: {hours: 100, psnr_rel: 85, ssim_rel: 100}
+    note: '§4.3: "With 100 hours of actions, the performance increases further to 85% PSNR and 100% SSIM"'
+
+  - id: actions_1000h
+    name: 1000 of 2541 h of actions
+    overrides:
+      loader.action_label_frac: 0.3935458480913026  # = 1000/2541
+    paper: {hours: 1000, psnr_rel: null, ssim_rel: null}
+    note: "the paper's value is only in fig:actgen, whose numbers are not in the LaTeX source"
+
+  - id: actions_all
+    name: All actions (2541 h)
+    overrides:
+      loader.action_label_frac: 1.0
+    paper: {hours: 2541, psnr_rel: 100, ssim_rel: 100}
+    note: "the normalisation's 100% (paper: 100% by definition); both domains labelled"
+
+  - id: overworld_only
+    name: Overworld actions only
+    overrides:
+      loader.action_label_domains: [overworld]  # action_label_frac stays 1.0: every overworld episode
+    paper: {hours: null, psnr_rel: 76, ssim_rel: 80}
+    note: '§4.3: "76% of the PSNR and 80% of the SSIM"; the paper evaluates on the Nether and End, we on the nether'
+
+panels:
+  - id: amount
+    name: Amount of actions
+    figure: fig:actgen (left)
+    eval_domains: [overworld, nether]  # the whole holdout set, as the paper's
+    zero: actions_0h
+    full: actions_all
+    rows: [actions_0h, actions_10h, actions_100h, actions_1000h, actions_all]
+
+  - id: extrapolation
+    name: Overworld actions, evaluated on the nether
+    figure: fig:actgen (right)
+    eval_domains: [nether]
+    zero: actions_0h
+    full: actions_all
+    rows: [actions_0h, overworld_only, actions_all]
