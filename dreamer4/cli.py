@@ -1,7 +1,9 @@
 """Command line: `dreamer4 <command>` / `python -m dreamer4 <command>`.
 
-Every command takes `--profile P`, optional `--config FILE` (repeatable) and trailing
-`key.sub=value` overrides, resolved by `dreamer4.config.load_config`. Commands import their
+Every command takes `--profile P`, optional `--config FILE` (repeatable; a path relative to the
+repository also works from elsewhere, e.g. `dreamer4/profiles/vpt_gpu.yaml`) and `key.sub=value`
+overrides, resolved by `dreamer4.config.load_config`. Overrides may come anywhere after the command
+(also after its options: `import-vpt SRC --out DIR vpt.height=144`). Commands import their
 implementation lazily so `dreamer4 --help` stays fast.
 """
 
@@ -19,8 +21,17 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted config overrides")
 
 
+def _config_file(path: str) -> str:
+    """A `--config` path as given, else relative to the repository (like `_spec_file`)."""
+    from pathlib import Path
+
+    from dreamer4.config import REPO_ROOT
+
+    return path if Path(path).exists() or Path(path).is_absolute() else str(REPO_ROOT / path)
+
+
 def _config(args: argparse.Namespace):
-    return load_config(args.profile, args.config, args.overrides)
+    return load_config(args.profile, [_config_file(f) for f in args.config], args.overrides)
 
 
 def _cmd_config_show(args):
@@ -31,6 +42,22 @@ def _cmd_data_collect(args):
     from dreamer4.data.collect import collect
 
     collect(_config(args), out=args.out, domain=args.domain)
+
+
+def _cmd_data_import_vpt(args):
+    from pathlib import Path
+
+    from dreamer4.data.vpt_import import import_vpt
+
+    from dreamer4.data.episodes import DatasetError
+    from dreamer4.data.vpt import RecordingError
+
+    out = args.out if args.out is not None else Path("data/vpt") / args.profile
+    try:
+        import_vpt(args.src, out, _config(args))
+    except (RecordingError, DatasetError) as e:  # they name the file and what is wrong
+        print(f"dreamer4: import-vpt: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 def _cmd_data_contractor_eval(args):
@@ -130,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--domain", default=None, choices=("overworld", "nether"))
     c.add_argument("--out", default=None, help="dataset folder (default: the profile's data_dir)")
     c.set_defaults(func=_cmd_data_collect)
+    v = data.add_parser("import-vpt", help="import OpenAI VPT contractor recordings (mp4 + jsonl) "
+                                           "into a dataset folder (resumable; docs/vpt.md)")
+    v.add_argument("src", metavar="SRC", help="folder holding the recordings (any depth)")
+    _add_common(v)
+    v.add_argument("--out", default=None, help="dataset folder (default: data/vpt/<profile>)")
+    v.set_defaults(func=_cmd_data_import_vpt)
     e = data.add_parser("contractor-eval", help="measure the contractor's milestone success rates")
     _add_common(e)
     e.add_argument("--episodes", type=int, default=64)
@@ -179,8 +212,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse, letting `key=value` overrides follow options too: argparse stops filling a trailing
+    `nargs="*"` positional at the first option, so `SRC --out DIR a.b=1` would leave `a.b=1` over."""
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    stray = [x for x in extra if x.startswith("-") or "=" not in x]
+    if stray or (extra and not hasattr(args, "overrides")):
+        parser.error(f"unrecognized arguments: {' '.join(stray or extra)}")
+    if extra:
+        args.overrides = [*args.overrides, *extra]
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse_args(argv)
     try:
         args.func(args)
     except ConfigError as e:

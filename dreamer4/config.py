@@ -352,6 +352,46 @@ class DiamondConfig:
             raise ConfigError(f"diamond.min_success={self.min_success} must lie in [0, 1]")
 
 
+VPTSubset = Literal[6, 7, 8, 9, 10]  # VPT's contractor subsets (data/6.xx … data/10.xx folders)
+
+
+@dataclass
+class VPTConfig:
+    """Import of the OpenAI VPT contractor recordings (`dreamer4 data import-vpt`,
+    `dreamer4.data.vpt_import`), paper appendix A "Minecraft VPT"; docs/vpt.md."""
+
+    # Stored frame size (VPT's native 360×640 by default); smaller sizes are resized with INTER_AREA.
+    # Must be the tokenizer's frame when training on it (`validate`: keyboard_mouse configs).
+    height: int = 360
+    width: int = 640
+    holdout_frac: float = 0.1  # share of 5-minute chunks in the holdout split (hash of the chunk id)
+    # Subsets to import (by the data/<major>.<minor>/ folder). None = everything found, also
+    # recordings outside such folders. Overworld/Nether experiments: [8, 9, 10].
+    subsets: list[VPTSubset] | None = None
+    draw_cursor: bool = True  # draw the mouse cursor on frames with a GUI open (VPT does)
+    fix_stuck_attack: bool = True  # drop an attack button held from the first tick (VPT does)
+    max_recordings: int | None = None  # import only the first n eligible recordings (by id); None = all
+    # A corrupt file or a frames/ticks disagreement: "skip" lists it in the report; "error" stops.
+    on_error: Literal["skip", "error"] = "skip"
+    workers: int = 1  # spawned import processes; ≤ 1 imports in the calling process
+
+    def __post_init__(self):
+        # Also checked here (not only by the loader's type check): `import_vpt` takes a VPTConfig
+        # built directly in Python.
+        for key in ("height", "width"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"vpt.{key}={getattr(self, key)} must be ≥ 1")
+        if not 0.0 <= self.holdout_frac <= 1.0:
+            raise ConfigError(f"vpt.holdout_frac={self.holdout_frac} must lie in [0, 1]")
+        valid = typing.get_args(VPTSubset)
+        if self.subsets is not None and not set(self.subsets) <= set(valid):
+            raise ConfigError(f"vpt.subsets={self.subsets} must be a subset of {list(valid)}")
+        if self.max_recordings is not None and self.max_recordings < 0:
+            raise ConfigError(f"vpt.max_recordings={self.max_recordings} must be ≥ 0 (None = all)")
+        if self.on_error not in ("skip", "error"):
+            raise ConfigError(f"vpt.on_error={self.on_error!r} is not one of 'skip', 'error'")
+
+
 @dataclass
 class Config:
     profile: str = "small"
@@ -371,6 +411,7 @@ class Config:
     agent: AgentConfig = field(default_factory=AgentConfig)
     imagine: ImagineConfig = field(default_factory=ImagineConfig)
     diamond: DiamondConfig = field(default_factory=DiamondConfig)
+    vpt: VPTConfig = field(default_factory=VPTConfig)
 
     def path(self, template: str) -> Path:
         return Path(template.format(profile=self.profile, domain=self.env.domain))
@@ -528,6 +569,18 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"loader.{key}={value} must lie in [0, 1]")
     if not 0.0 <= cfg.collect.holdout_frac < 1.0:
         raise ConfigError(f"collect.holdout_frac={cfg.collect.holdout_frac} must lie in [0, 1)")
+    if cfg.dynamics.action_space == "keyboard_mouse":
+        # The VPT data path: the frames `data import-vpt` stores under this config must be the
+        # frames this config's tokenizer reads (a mismatch would only surface at the first batch).
+        tok = cfg.tokenizer
+        for key, have, want in (("height", cfg.vpt.height, tok.image_height or tok.image_size),
+                                ("width", cfg.vpt.width, tok.image_size)):
+            if have != want:
+                raise ConfigError(
+                    f"vpt.{key}={have} but the tokenizer's frame {key} is {want} "
+                    f"(tokenizer.image_height={tok.image_height}, tokenizer.image_size={tok.image_size}); "
+                    f"with dynamics.action_space=keyboard_mouse the imported VPT frames must be the "
+                    f"tokenizer's frames (see dreamer4/profiles/vpt_gpu.yaml)")
 
 
 def _validate_transformer(t: TransformerConfig, where: str) -> None:

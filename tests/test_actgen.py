@@ -212,7 +212,8 @@ def test_table_on_hand_made_records(spec):
     rng = np.random.default_rng(0)
     base = {d: rng.normal(20, 3, 8) for d in ("overworld", "nether")}
     sbase = {d: rng.uniform(0.3, 0.5, 8) for d in ("overworld", "nether")}
-    noise = {d: rng.normal(0, 3, 8) for d in ("overworld", "nether")}
+    # ±3 dB per window around a 0.1 dB gap: the SE of the gap is ~1 dB, 0.1 is far inside it
+    noise = {"nether": 0.1 + 3.0 * (-1.0) ** np.arange(8)}
     shift = {"actions_0h": 0.0, "actions_10h": 1.0, "actions_100h": 1.5, "actions_1000h": 2.0, "actions_all": 2.0}
     records = {}
     for rid, s in shift.items():

@@ -18,6 +18,15 @@ from dreamer4.train.agent import _mtp_action, agent_forward, agent_terms, freeze
 from dreamer4.train.checkpoint import save_checkpoint
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models on shared cores: one intra-op thread avoids spin-wait contention (10-30× faster)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def smoke_cfg(*overrides):
     return load_config("smoke", overrides=["train.precision=fp32", *overrides])
 
@@ -131,8 +140,10 @@ def test_phase2_masks_bc_on_relevant_dynamics_on_uniform():
     base = {"z": z, "action": a, "action_mask": m, "task": torch.tensor([0, 1]),
             "task_reward": torch.ones(2, 4), "single_image": torch.zeros(2, dtype=torch.bool)}
     terms, metrics = agent_forward(model, dict(base, relevant=torch.zeros(2, dtype=torch.bool)), cfg, torch.device("cpu"))
+    terms = {k: v.detach() for k, v in terms.items()}
     assert float(terms["bc"]) == 0.0 and float(metrics["bc_items"]) == 0 and float(terms["dynamics"]) > 0
     terms, metrics = agent_forward(model, dict(base, relevant=torch.ones(2, dtype=torch.bool)), cfg, torch.device("cpu"))
+    terms = {k: v.detach() for k, v in terms.items()}
     assert float(terms["dynamics"]) == 0.0 and float(terms["bc"]) > 0 and float(metrics["bc_items"]) == 2
     scratch = smoke_cfg("agent.world_model=false")
     terms, _ = agent_forward(model, dict(base, relevant=torch.ones(2, dtype=torch.bool)), scratch, torch.device("cpu"))

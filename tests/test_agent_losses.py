@@ -8,6 +8,15 @@ import torch
 from dreamer4.agent import losses as L
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models on shared cores: one intra-op thread avoids spin-wait contention (10-30× faster)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_symlog_symexp_values_and_inverse():
     x = torch.tensor([-1e4, -20.0, -1.0, 0.0, 0.5, 3.0, 1e6], dtype=torch.float64)
     expected = torch.tensor([-math.log(1e4 + 1), -math.log(21), -math.log(2), 0.0, math.log(1.5), math.log(4),

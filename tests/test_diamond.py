@@ -7,12 +7,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from dreamer4.config import ConfigError, load_config
 from dreamer4.envs.tasks import AGENT_TASKS, Rung
 from dreamer4.experiments import diamond as D
 
 TEX = Path("/work/shared/paper/dreamer4.tex")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models on shared cores: one intra-op thread avoids spin-wait contention (10-30× faster)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def test_spec_rows_and_paper_numbers_match_the_tex():
@@ -96,13 +106,12 @@ def test_harness_is_deterministic_and_worlds_are_shared_across_rows():
     cfg = load_config("smoke", overrides=["diamond.steps=25", "diamond.envs=2"])
     seeds = [1_000_000, 1_000_001]
     a = D.play({"r": D.RandomActor(), "r2": D.RandomActor()}, cfg, seeds, progress=False)
-    b = D.play({"r": D.RandomActor()}, cfg, seeds, progress=False)
-    assert a["r"]["episodes"] == b["r"]["episodes"] == a["r2"]["episodes"]  # same seeds → same results
+    assert a["r"]["episodes"] == a["r2"]["episodes"]  # every row plays copies of the same worlds
     assert [e["seed"] for e in a["r"]["episodes"]] == seeds
+    worlds = D.fresh_worlds(cfg, seeds)  # generated again, from the seeds alone
+    assert D.play_chunk(D.RandomActor(), worlds, seeds, 25) == a["r"]["episodes"]  # same seeds → same results
     # lockstep chunking does not change a random agent's episodes (per-episode generators)
-    one = D.play({"r": D.RandomActor()}, D.load_config("smoke", overrides=["diamond.steps=25", "diamond.envs=1"]),
-                 seeds[:1], progress=False)
-    assert one["r"]["episodes"][0] == a["r"]["episodes"][0]
+    assert D.play_chunk(D.RandomActor(), worlds[1:], seeds[1:], 25) == a["r"]["episodes"][1:]
 
 
 def test_summary_and_claims_by_hand():

@@ -295,3 +295,33 @@ def test_recorder_zip_members_are_npy(tmp_path):
         assert all(n.endswith(".npy") for n in zf.namelist())
     with np.load(tmp_path / "e.npz", allow_pickle=False) as npz:
         assert npz["image"].dtype == np.uint8
+
+
+def test_vpt_action_extras_are_validated_and_read_by_name(tmp_path):
+    """VPT's per-row arrays are optional extras with a fixed dtype and shape (docs/vpt.md)."""
+    ep = fake_episode()  # the length `_rewrite` uses
+    n = len(ep)
+    rng = np.random.default_rng(0)
+    vpt = {"action_keys": rng.random((n, 23)) < 0.3, "action_mouse": rng.integers(0, 121, n),
+           "vpt_camera": rng.normal(size=(n, 2)).astype(np.float32), "vpt_null": np.zeros(n, bool),
+           "vpt_gui": np.ones(n, bool)}
+    ep.extras.update(vpt)
+    write_episode(tmp_path / "e.npz", ep)
+    back = read_episode(tmp_path / "e.npz")
+    assert list(back.extras) == ["semantic", *vpt]
+    for k, v in vpt.items():
+        np.testing.assert_array_equal(back.extras[k], v, err_msg=k)
+    assert set(read_episode(tmp_path / "e.npz", extras=["action_keys", "action_mouse"]).extras) == {
+        "action_keys", "action_mouse"}
+    with pytest.raises(ValueError, match="unknown episode extras \\['nope'\\]"):
+        read_episode(tmp_path / "e.npz", extras=["nope"])
+    for key, bad, match in (("action_keys", vpt["action_keys"].astype(np.float32), "'action_keys' must be bool"),
+                            ("vpt_camera", np.zeros((n, 3), np.float32), r"'vpt_camera' must be float32 \(N, 2\)"),
+                            ("action_mouse", vpt["action_mouse"][:-1], "inconsistent lengths")):
+        path = _rewrite(tmp_path, lambda a: a.update({**vpt, key: bad}))
+        with pytest.raises(EpisodeError, match=match):
+            read_episode(path)
+    half = fake_episode()
+    half.extras["action_keys"] = vpt["action_keys"]
+    with pytest.raises(ValueError, match="without \\['action_mouse'\\]: action components are stored together"):
+        write_episode(tmp_path / "h.npz", half)

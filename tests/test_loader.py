@@ -88,7 +88,7 @@ def test_keys_shapes_dtypes(ds):
         "task_reward": ((B, T), torch.float32), "relevant": ((B,), torch.bool),
         "single_image": ((B,), torch.bool), "episode": ((B,), torch.int64), "start": ((B,), torch.int64),
     }
-    assert set(b) == set(expect)
+    assert set(b) == set(expect) and loader.action_space.name == "crafter"  # one integer action
     for k, (shape, dtype) in expect.items():
         assert tuple(b[k].shape) == shape and b[k].dtype == dtype, k
 

@@ -450,3 +450,180 @@ def test_lost_file_is_reimported(imported, tree, tmp_path):
         again = vi.import_vpt(tree, root, VPTConfig(height=H, width=W), progress=False)
     assert again.imported == 1 and again.kept == 2
     assert sha256_file(root / imported.dataset.episodes[0].file) == digest
+
+
+# --------------------------------------------------------------------------- config, CLI, profiles
+
+
+def test_config_section_and_validation():
+    from dreamer4.config import Config, ConfigError, VPTConfig as SectionConfig, load_config
+
+    assert VPTConfig is SectionConfig and isinstance(Config().vpt, VPTConfig)
+    cfg = load_config("smoke", overrides=["vpt.height=144", "vpt.width=256", "vpt.subsets=[8, 9, 10]"])
+    assert (cfg.vpt.height, cfg.vpt.width, cfg.vpt.subsets) == (144, 256, [8, 9, 10])
+    assert vi.vpt_config(cfg) is cfg.vpt
+    for override, match in (("vpt.subsets=[5]", r"vpt\.subsets\[0\]: 5 is not one of 6"),
+                            ("vpt.on_error=maybe", r"vpt\.on_error: 'maybe' is not one of"),
+                            ("vpt.height=0", r"vpt\.height=0 must be ≥ 1"),
+                            ("vpt.holdout_frac=1.5", r"vpt\.holdout_frac=1.5"),
+                            ("vpt.hieght=3", r"vpt\.hieght.*did you mean 'height'")):
+        with pytest.raises(ConfigError, match=match):
+            load_config("smoke", overrides=[override])
+    with pytest.raises(ConfigError, match="vpt.subsets=.*must be a subset"):
+        VPTConfig(subsets=[11])  # built directly (import_vpt's Python API) it validates too
+    # keyboard_mouse configs train on imported VPT frames: they must be the tokenizer's frames
+    with pytest.raises(ConfigError, match="vpt.height=360 but the tokenizer's frame height is 64"):
+        load_config("smoke", overrides=["dynamics.action_space=keyboard_mouse"])
+
+
+def test_cli_import_vpt(tree, imported, tmp_path, monkeypatch, capsys):
+    from dreamer4.cli import main, parse_args
+
+    args = parse_args(["data", "import-vpt", "/v", "--out", "d", "vpt.height=144", "--profile", "gpu",
+                       "--config", "f.yaml", "vpt.width=256"])
+    assert (args.src, args.out, args.profile, args.config) == ("/v", "d", "gpu", ["f.yaml"])
+    assert args.overrides == ["vpt.height=144", "vpt.width=256"]  # also after the options
+    with pytest.raises(SystemExit):
+        parse_args(["data", "import-vpt", "/v", "--outt", "d"])
+    # runs: the default --out is data/vpt/<profile>, relative to the working folder
+    monkeypatch.chdir(tmp_path)
+    assert main(["data", "import-vpt", str(tree), f"vpt.height={H}", "--profile", "smoke", f"vpt.width={W}"]) == 0
+    ds = Dataset.open(tmp_path / "data" / "vpt" / "smoke")
+    key = lambda d: sorted((i.file, i.sha256) for i in d.episodes)  # noqa: E731
+    assert key(ds) == key(imported.dataset)  # = import_vpt with VPTConfig(height=H, width=W)
+    run = ds.manifest["runs"][0]
+    assert run["config"]["profile"] == "smoke" and run["config"]["vpt"]["height"] == H
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:  # an error naming the path, without a traceback
+        main(["data", "import-vpt", str(tmp_path / "nope"), "--profile", "smoke"])
+    assert e.value.code == 1 and "nope' does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("profile", ["gpu", "paper"])
+def test_vpt_profile_overlays(profile):
+    import torch
+
+    from dreamer4.config import PROFILE_DIR, load_config
+    from dreamer4.dynamics import DynamicsModel
+    from dreamer4.tokenizer import Tokenizer
+
+    cfg = load_config(profile, files=[PROFILE_DIR / f"vpt_{profile}.yaml"])
+    assert cfg.dynamics.action_space == "keyboard_mouse" and cfg.loader.tasks is None
+    assert str(cfg.path(cfg.data_dir)) == f"data/vpt/{profile}"  # = import-vpt's default --out
+    lay = vpt.layout_of(cfg)
+    with torch.device("meta"):
+        tok, dyn = Tokenizer(cfg.tokenizer), DynamicsModel.from_config(cfg)
+    assert (tok.height, tok.width) == (cfg.vpt.height, cfg.vpt.width) == (lay.height, lay.width)
+    assert tok.grid == lay.grid and tok.num_patches == lay.patch_tokens
+    assert (dyn.spatial_tokens, dyn.channels) == (lay.spatial_tokens, lay.channels)
+    assert [(c.name, c.size) for c in dyn.space.components] == [("keys", len(KEYS)), ("mouse", MOUSE_CLASSES)]
+    if profile == "gpu":
+        assert (cfg.vpt.height, cfg.vpt.width, tok.grid, tok.num_patches) == (144, 256, (9, 16), 144)
+    else:
+        assert lay == PAPER_LAYOUT and tok.num_patches == 960 and (tok.num_latents, tok.bottleneck_dim) == (512, 16)
+        assert (dyn.spatial_tokens, dyn.channels, dyn.context) == (256, 32, 192)
+        assert (cfg.loader.seq_len, cfg.loader.long_seq_len) == (64, 256)
+
+
+# --------------------------------------------------------------------------- episodes and the loader
+
+
+def test_imported_episodes_carry_the_action_arrays_as_extras(imported):
+    from dreamer4.data.episodes import ACTION_EXTRAS
+
+    ds = imported.dataset
+    info = ds.episodes[0]
+    ep = ds.read(info, extras=True)
+    layout = {k: (v.dtype, v.shape) for k, v in ep.extras.items()}
+    n = info.frames
+    assert layout == {"action_keys": (np.dtype(bool), (n, 23)), "action_mouse": (np.dtype(np.int64), (n,)),
+                      "vpt_camera": (np.dtype(np.float32), (n, 2)), "vpt_null": (np.dtype(bool), (n,)),
+                      "vpt_gui": (np.dtype(bool), (n,))}
+    assert np.array_equal(ep.extras["action_mouse"], ep.action)
+    assert ds.read(info).extras == {} and set(ds.read(info, extras=ACTION_EXTRAS).extras) == set(ACTION_EXTRAS)
+    # read back and written again through Episode (validated): the importer's exact arrays
+    import io
+    import zipfile
+
+    from dreamer4.data.episodes import episode_bytes
+
+    members = lambda f: {i.filename: zipfile.ZipFile(f).read(i) for i in zipfile.ZipFile(f).infolist()}  # noqa: E731
+    assert members(io.BytesIO(episode_bytes(ep))) == members(ds.root / info.file)
+
+
+LOADER_CFG = dict(batch_size=6, seq_len=4, long_seq_len=8, long_every=0, single_image_frac=0.0, seed=0)
+
+
+def _vpt_model_config():
+    from dreamer4.config import load_config
+
+    # smoke-sized, reading the imported 36×64 frames (padded to 48×64 for 16-pixel patches)
+    return load_config("smoke", overrides=["dynamics.action_space=keyboard_mouse", f"vpt.height={H}",
+                                           f"vpt.width={W}", f"tokenizer.image_height={H}", "tokenizer.pad=[12, 0]"])
+
+
+def test_loader_serves_keyboard_mouse_actions_to_the_dynamics_model(imported):
+    import torch
+
+    from dreamer4.config import LoaderConfig
+    from dreamer4.data.loader import SequenceLoader
+    from dreamer4.dynamics import DynamicsModel
+    from dreamer4.tokenizer import Tokenizer
+
+    ds = imported.dataset
+    loader = SequenceLoader(ds, LoaderConfig(**LOADER_CFG, relevant_frac=0.5, action_label_frac=0.5))
+    assert loader.action_space.name == "keyboard_mouse" and not loader.labeled.all()
+    cfg = _vpt_model_config()
+    torch.manual_seed(0)
+    tok, model = Tokenizer(cfg.tokenizer).eval(), DynamicsModel.from_config(cfg).eval()
+    for i in range(3):
+        b = loader.batch(i)
+        a, mask = b["action"], b["action_mask"]
+        B, T = mask.shape
+        assert set(a) == {"keys", "mouse"} and (a["keys"].shape, a["keys"].dtype) == ((B, T, 23), torch.bool)
+        assert (a["mouse"].shape, a["mouse"].dtype) == ((B, T), torch.int64)
+        for j in range(B):  # labels = the episode rows; zeros where masked
+            info, s = loader.episodes[int(b["episode"][j])], int(b["start"][j])
+            rows = ds.read(info, extras=True).extras
+            m = mask[j].numpy()
+            assert np.array_equal(a["keys"][j].numpy()[m], rows["action_keys"][s:s + T][m])
+            assert np.array_equal(a["mouse"][j].numpy()[m], rows["action_mouse"][s:s + T][m])
+            assert not a["keys"][j][~mask[j]].any() and not a["mouse"][j][~mask[j]].any()
+        with torch.no_grad():
+            z = tok.encode(b["image"])
+            ones = torch.ones(B, T)
+            out = model(z, ones, ones, a, mask, b["single_image"])
+            tokens = model.action_encoder(a, mask, (B, T))
+        assert out.pred.shape == z.shape == (B, T, cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim)
+        unlabeled = model.action_encoder(None, None, (B, T))
+        assert torch.equal(tokens[~mask], unlabeled[~mask]) and not torch.allclose(tokens[mask], unlabeled[mask])
+
+
+def test_loader_tasks_are_the_vpt_tasks(imported, tmp_path):
+    import dataclasses
+
+    from dreamer4.config import LoaderConfig
+    from dreamer4.data.episodes import write_dataset
+    from dreamer4.data.loader import SequenceLoader
+
+    loader = SequenceLoader(imported.dataset, LoaderConfig(**LOADER_CFG, relevant_frac=1.0))
+    assert loader.tasks == VPT_TASKS == loader.event_names  # tasks=None: the dataset's 20 columns
+    seen = set()
+    for i in range(5):
+        b = loader.batch(i)
+        for j in range(len(b["task"])):
+            k = int(b["task"][j])
+            seen.add(VPT_TASKS[k])
+            assert b["events"][j, 1:, k].any()  # the id indexes the event column that fired
+            assert np.array_equal(b["task_reward"][j].numpy(), b["events"][j, :, k].numpy().astype(np.float32))
+    assert seen == {"mine_log", "craft_planks"}  # the only events of the synthetic recordings
+    sub = SequenceLoader(imported.dataset, LoaderConfig(**LOADER_CFG, relevant_frac=1.0, tasks=["craft_planks"]))
+    assert sub.tasks == ("craft_planks",) and (sub.batch(0)["task"] == 0).all()
+    on_device = SequenceLoader(imported.dataset, LoaderConfig(**LOADER_CFG), device="cpu").batch(0)["action"]
+    assert {k: v.device.type for k, v in on_device.items()} == {"keys": "cpu", "mouse": "cpu"}
+    # one dataset holds one action space
+    ep = imported.dataset.read(0, extras=True)
+    mixed = write_dataset(tmp_path / "mixed", [ep, dataclasses.replace(ep, extras={})], ["train", "train"],
+                          identity={})
+    with pytest.raises(DatasetError, match="lacks the action components"):
+        SequenceLoader(mixed, LoaderConfig(**LOADER_CFG))

@@ -408,7 +408,7 @@ class Contractor:
             self.goal = "survive:dodge"
             return d
         inv, night = s.inv, self._night
-        edge = not night and s.world.daylight < 0.99  # just before or after the night's rest
+        edge = not night and s.world.daylight < 0.9999  # the ~50 steps before/after the night
         # Leave a need once it is met.
         if self._need == "drink" and inv["drink"] >= 9:
             self._need = None
@@ -418,22 +418,25 @@ class Contractor:
         if self._need == "rest" and not s.sleeping and inv["health"] >= (7 if night else 6) \
                 and inv["energy"] >= (9 if night else 3):
             self._need = None
-        # Critical thirst/hunger interrupt anything (at night only at the last moment: a
-        # point of health lost to thirst is cheaper than a zombie's two); otherwise start a
-        # need when it is due, topping up before and after the night and when passing by.
+        # Critical thirst/hunger interrupt anything; otherwise start a need when it is due,
+        # topping up before and after the night and when passing by. Thirst or hunger at 0
+        # costs 1 health per 15 steps and a zombie 2 per contact, so at night even critical
+        # needs keep away from the zombie zone (`self._safe`), unless we are dying anyway.
         critical = 1 if night else 2
+        if inv["health"] <= 2:
+            self._safe = False
         if inv["drink"] <= critical:
-            self._need, self._safe = "drink", False
+            self._need = "drink"
         elif inv["food"] <= critical:
-            self._need, self._safe = "food", False
+            self._need = "food"
         elif inv["health"] <= 3:
             self._need = "rest"  # wounded: heal sealed in before anything that is not critical
         elif self._need is None and night and (inv["energy"] <= 5 or inv["health"] <= 6):
             self._need = "rest"
         elif self._need is None:
-            if inv["drink"] <= 4 or (inv["drink"] <= 7 and (edge or self._close(s, "water", 3))):
+            if inv["drink"] <= 5 or (inv["drink"] <= 7 and (edge or self._close(s, "water", 3))):
                 self._need = "drink"
-            elif inv["food"] <= 4 or (inv["food"] <= 6 and (edge or self._close_cow(s, 5))):
+            elif inv["food"] <= 5 or (inv["food"] <= 7 and (edge or self._close_cow(s, 5))):
                 self._need = "food"
             elif inv["energy"] <= 2 or inv["health"] <= 3:
                 self._need = "rest"

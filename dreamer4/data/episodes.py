@@ -16,11 +16,22 @@ the action that *produced* frame t sits beside it).
                                             row 0 is zeros, as Recorder writes it
     semantic            (N, A, A) uint8     optional (Recorder): internal world view
     player_pos          (N, 2) int64        optional (Recorder)
+    action_keys         (N, K) bool         optional (VPT): the `keys` component of the
+                                            `keyboard_mouse` action space (K = 23)
+    action_mouse        (N,) int64          optional (VPT): its `mouse` component (121 classes)
+    vpt_camera          (N, 2) float32      optional (VPT): camera degrees (pitch, yaw), unquantised
+    vpt_null            (N,) bool           optional (VPT): null action (no key, mouse still)
+    vpt_gui             (N,) bool           optional (VPT): a GUI is open at frame t
     events              (N, E) bool         ours: event e fired on entering frame t
     event_names         (E,) str            ours: column names of `events` (achievements)
     domain              () str              ours: 'overworld' | 'nether'
     seed                () int64            ours: world seed
     format_version      () int64            ours: `EPISODE_VERSION`
+
+The optional arrays are `Episode.extras` (`EXTRA_KEYS`); `read_episode(..., extras=...)` reads
+all, none or a named subset of them (the loader reads only the action components, never
+`semantic`). A multi-component action is stored both ways: `action` keeps one integer per row
+(VPT: the mouse class) so single-action readers still work, and the components sit beside it.
 
 Everything loads with `allow_pickle=False`. Any problem with a file (not a zip, truncated, a bad
 CRC, missing keys, wrong dtypes, inconsistent lengths, checksum or size mismatch against the
@@ -76,7 +87,18 @@ SPLITS = ("train", "holdout")
 # Per-step arrays that every episode file has (besides the achievement_/ainventory_ columns).
 _STEP_KEYS = ("image", "action", "reward", "done", "discount", "events")
 _META_KEYS = ("event_names", "domain", "seed", "format_version")
-_EXTRA_KEYS = ("semantic", "player_pos")
+# Optional per-step arrays (`Episode.extras`): dtype and trailing shape (None = any size) of each
+# one with a fixed layout; semantic / player_pos are Recorder's and only length-checked (written as
+# given, so Crafter files stay byte-identical). Action components come in pairs (ACTION_EXTRAS).
+_EXTRA_LAYOUT: dict[str, tuple[type, tuple[int | None, ...]]] = {
+    "action_keys": (np.bool_, (None,)),
+    "action_mouse": (np.int64, ()),
+    "vpt_camera": (np.float32, (2,)),
+    "vpt_null": (np.bool_, ()),
+    "vpt_gui": (np.bool_, ()),
+}
+EXTRA_KEYS = ("semantic", "player_pos", *_EXTRA_LAYOUT)
+ACTION_EXTRAS = ("action_keys", "action_mouse")  # the keyboard_mouse components: both or neither
 
 
 class DatasetError(ValueError):
@@ -110,7 +132,7 @@ class Episode:
     inventory_names: tuple[str, ...]
     domain: str
     seed: int
-    extras: dict[str, np.ndarray] = field(default_factory=dict)  # semantic, player_pos
+    extras: dict[str, np.ndarray] = field(default_factory=dict)  # optional arrays, keys in EXTRA_KEYS
 
     def __len__(self) -> int:
         return int(self.image.shape[0])
@@ -138,10 +160,15 @@ class Episode:
             out[f"achievement_{name}"] = np.asarray(self.achievements[:, j], np.int32)
         for j, name in enumerate(self.inventory_names):
             out[f"ainventory_{name}"] = np.asarray(self.inventory[:, j], np.int32)
+        present = [k for k in ACTION_EXTRAS if k in self.extras]
+        if present and len(present) != len(ACTION_EXTRAS):
+            raise ValueError(f"episode extras {present} without {sorted(set(ACTION_EXTRAS) - set(present))}: "
+                             f"action components are stored together")
         for key, value in self.extras.items():
-            if key not in _EXTRA_KEYS:
-                raise ValueError(f"unknown episode extra {key!r}; valid: {', '.join(_EXTRA_KEYS)}")
-            out[key] = np.asarray(value)
+            if key not in EXTRA_KEYS:
+                raise ValueError(f"unknown episode extra {key!r}; valid: {', '.join(EXTRA_KEYS)}")
+            layout = _EXTRA_LAYOUT.get(key)
+            out[key] = np.asarray(value) if layout is None else np.asarray(value, layout[0])
         _check_arrays(out, "<episode being written>")
         return out
 
@@ -166,9 +193,22 @@ def write_episode(path: str | Path, ep: Episode) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def read_episode(path: str | Path, *, extras: bool = True, data: bytes | None = None) -> Episode:
-    """Load and validate one episode file (`data`: its bytes, if already read)."""
+def _wanted_extras(extras: bool | Iterable[str]) -> frozenset[str]:
+    if isinstance(extras, bool):
+        return frozenset(EXTRA_KEYS) if extras else frozenset()
+    wanted = frozenset(extras)
+    unknown = sorted(wanted - set(EXTRA_KEYS))
+    if unknown:
+        raise ValueError(f"unknown episode extras {unknown}; valid: {', '.join(EXTRA_KEYS)}")
+    return wanted
+
+
+def read_episode(path: str | Path, *, extras: bool | Iterable[str] = True,
+                 data: bytes | None = None) -> Episode:
+    """Load and validate one episode file (`data`: its bytes, if already read). `extras`: read
+    every optional array (True), none (False) or the named ones; the others are not decompressed."""
     path = Path(path)
+    wanted = _wanted_extras(extras)
     if data is None:
         try:
             data = path.read_bytes()
@@ -181,7 +221,7 @@ def read_episode(path: str | Path, *, extras: bool = True, data: bytes | None = 
         if not isinstance(npz, np.lib.npyio.NpzFile):
             raise ValueError(f"a single .npy array {getattr(npz, 'shape', '')}, not an .npz archive")
         with npz:
-            arrays = {k: npz[k] for k in npz.files if extras or k not in _EXTRA_KEYS}
+            arrays = {k: npz[k] for k in npz.files if k in wanted or k not in EXTRA_KEYS}
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as e:
         # BadZipFile: not a zip / truncated central directory; zlib.error / EOFError: corrupt or
         # cut deflate stream; ValueError: object arrays (pickle refused) or bad .npy headers.
@@ -208,7 +248,7 @@ def read_episode(path: str | Path, *, extras: bool = True, data: bytes | None = 
         inventory_names=inv_names,
         domain=str(arrays["domain"]),
         seed=int(arrays["seed"]),
-        extras={k: arrays[k] for k in _EXTRA_KEYS if k in arrays},
+        extras={k: arrays[k] for k in EXTRA_KEYS if k in arrays},
     )
 
 
@@ -254,6 +294,16 @@ def _check_arrays(arrays: dict[str, np.ndarray], where: str) -> None:
     bad = {k: arrays[k].shape for k in per_step if arrays[k].ndim < 1 or arrays[k].shape[0] != n}
     if bad:
         fail(f"inconsistent lengths: 'image' has {n} rows but {bad}")
+    for key, (dtype, trailing) in _EXTRA_LAYOUT.items():
+        if key not in arrays:
+            continue
+        value, kind = arrays[key], np.dtype(dtype).kind
+        kinds = "iu" if kind in "iu" else kind
+        shape_ok = value.ndim == 1 + len(trailing) and all(
+            want is None or have == want for have, want in zip(value.shape[1:], trailing))
+        if value.dtype.kind not in kinds or not shape_ok:
+            want = ", ".join(["N", *("K" if t is None else str(t) for t in trailing)])
+            fail(f"{key!r} must be {np.dtype(dtype).name} ({want}), got {value.dtype} {value.shape}")
     if n > 1 and arrays["done"][:-1].any():
         fail("'done' is set before the last row (an episode ends at its first done)")
 
@@ -461,8 +511,9 @@ class Dataset:
             self._verified.add(info.file)
         return data
 
-    def read(self, info: EpisodeInfo | int, *, extras: bool = False) -> Episode:
-        """Load one episode (by entry or position in `self.episodes`) and check it matches."""
+    def read(self, info: EpisodeInfo | int, *, extras: bool | Iterable[str] = False) -> Episode:
+        """Load one episode (by entry or position in `self.episodes`) and check it matches;
+        `extras` as in `read_episode` (default: none)."""
         if isinstance(info, int):
             info = self.episodes[info]
         path = self.root / info.file

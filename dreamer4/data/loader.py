@@ -5,20 +5,25 @@ frames in one contiguous array) and draws batches with vectorised numpy indexing
 a pure function of `(cfg.seed, rank, i)`: `loader.batch(i)` gives random access, so a resumed
 run continues the exact batch stream, and DDP ranks draw disjoint streams via `rank`.
 
-Dimension letters: B batch items, T frames per item, H, W pixels, E event columns.
+Dimension letters: B batch items, T frames per item, H, W pixels, E event columns, K keys.
 
-Batch dict (torch tensors):
+Batch dict (torch tensors; `action` is a dict of them for a multi-component action space):
 
     image         (B, T, H, W, 3) uint8
-    action        (B, T) int64     action[t] produced frame t (recorded convention); 0 where masked
+    action        the action that produced frame t (recorded convention), zeros where masked, in
+                  the value format of the dataset's action space (`loader.action_space`,
+                  `dreamer4.actions`), i.e. what `DynamicsModel(..., action, action_mask)` takes:
+                  crafter         (B, T) int64
+                  keyboard_mouse  {"keys": (B, T, K=23) bool, "mouse": (B, T) int64}, from the
+                                  episodes' `action_keys` / `action_mouse` (VPT imports)
     action_mask   (B, T) bool      False where the label is hidden: episodes without labels, and
                                    every episode's reset frame (no action led to it)
     reward        (B, T) float32   env reward on entering frame t
     done          (B, T) bool      the episode terminated on entering frame t (death/time limit)
     events        (B, T, E) bool   columns = `loader.event_names` (all achievements)
-    task          (B,) int64       index into `loader.tasks` (default `envs.tasks.AGENT_TASKS`, so
-                                   ids are the agent's one-hot task ids): relevant items → the task
-                                   whose event the window contains; uniform items → a random task
+    task          (B,) int64       index into `loader.tasks` (the agent's one-hot task ids; see
+                                   "Tasks" below): relevant items → the task whose event the window
+                                   contains; uniform items → a random task
     task_reward   (B, T) float32   1 where the item's task event fires (paper: sparse task reward)
     relevant      (B,) bool        item drawn to contain a task event (BC / reward half)
     single_image  (B,) bool        treat the item's T frames as T separate images (the model masks
@@ -42,6 +47,14 @@ Choices (see docs/data.md):
   eligible frames keeps labels — the paper keeps "the first hours", not a random subset.
 - Lengths: batch i is long (T2 = `long_seq_len`) iff `length_schedule == "long"` or
   `long_every > 0 and (i + 1) % long_every == 0`; otherwise T1 = `seq_len`.
+- Tasks (`loader.tasks`, whose positions are the task ids): `cfg.tasks` if given (event names of
+  the dataset), else the task list of the dataset's kind — `envs.tasks.AGENT_TASKS` when its event
+  columns are Crafter's achievements (they contain every agent task), otherwise the dataset's own
+  event columns in order: for a VPT import that is the 20 tasks of `tab:mc_tasks`
+  (`data.vpt.VPT_TASKS` = `envs.tasks.PAPER_TASKS`), never Crafter's ids.
+- Action space: inferred from the data, not the config — episodes carrying `action_keys` and
+  `action_mouse` (every one of them, or none) are `keyboard_mouse`, others are `crafter` (one
+  integer `action`). Check it against `dynamics.action_space` where a model is built.
 """
 
 from __future__ import annotations
@@ -52,15 +65,26 @@ from typing import Iterable, Iterator
 import numpy as np
 import torch
 
+from dreamer4.actions import ActionSpace, get_action_space
 from dreamer4.config import ConfigError, LoaderConfig
-from dreamer4.data.episodes import DOMAINS, SPLITS, Dataset, DatasetError, EpisodeInfo
+from dreamer4.data.episodes import ACTION_EXTRAS, DOMAINS, SPLITS, Dataset, DatasetError, EpisodeInfo
 from dreamer4.envs.tasks import AGENT_TASKS
+
+ActionArrays = np.ndarray | dict[str, np.ndarray]
 
 
 def stochastic_round(x: float, rng: np.random.Generator) -> int:
     """floor(x) + Bernoulli(x - floor(x)): unbiased integer count."""
     base = int(np.floor(x))
     return base + int(rng.random() < x - base)
+
+
+def to_torch(value: ActionArrays, device: torch.device | None = None):
+    """A numpy array, or a dict of them (multi-component actions), → torch tensors (on `device`)."""
+    if isinstance(value, dict):
+        return {k: to_torch(v, device) for k, v in value.items()}
+    t = torch.from_numpy(np.ascontiguousarray(value))
+    return t if device is None else t.to(device, non_blocking=True)
 
 
 def labeled_prefix(frames: np.ndarray, frac: float) -> int:
@@ -149,30 +173,48 @@ class SequenceLoader:
         self.ep_frames = frames
         self.ep_start = np.concatenate([[0], np.cumsum(frames)])  # (episodes + 1,)
         n = int(self.ep_start[-1])
-        first = self.dataset.read(self.episodes[0])
+        first = self.dataset.read(self.episodes[0], extras=ACTION_EXTRAS)
         self.event_names: tuple[str, ...] = first.event_names
+        multi = all(k in first.extras for k in ACTION_EXTRAS)
+        self.action_space: ActionSpace = get_action_space("keyboard_mouse" if multi else "crafter")
         H, W = first.image.shape[1:3]
         self.image = np.empty((n, H, W, 3), np.uint8)
-        self.action = np.empty(n, np.int64)
+        self.action = np.empty(n, np.int64)  # keyboard_mouse: the mouse class (the episodes' `action`)
         self.reward = np.empty(n, np.float32)
         self.done = np.empty(n, bool)
         self.events = np.empty((n, len(self.event_names)), bool)
+        if multi:
+            keys = next(c for c in self.action_space.components if c.name == "keys")
+            mouse = next(c for c in self.action_space.components if c.name == "mouse")
+            self.action_keys = np.empty((n, keys.size), bool)
+            self.action_mouse = np.empty(n, np.int64)
         for i, info in enumerate(self.episodes):
-            ep = first if i == 0 else self.dataset.read(info)
+            ep = first if i == 0 else self.dataset.read(info, extras=ACTION_EXTRAS)
             if ep.event_names != self.event_names or ep.image.shape[1:3] != (H, W):
                 raise DatasetError(f"episode {info.file!r} has frames {ep.image.shape[1:3]} / events "
                                    f"{len(ep.event_names)}, unlike the first episode's {(H, W)} / "
                                    f"{len(self.event_names)}")
+            if all(k in ep.extras for k in ACTION_EXTRAS) != multi:
+                raise DatasetError(f"episode {info.file!r} {'lacks' if multi else 'has'} the action components "
+                                   f"{list(ACTION_EXTRAS)}, unlike the first episode {self.episodes[0].file!r}: "
+                                   f"one dataset holds one action space")
             sl = slice(self.ep_start[i], self.ep_start[i + 1])
             self.image[sl], self.action[sl], self.reward[sl] = ep.image, ep.action, ep.reward
             self.done[sl], self.events[sl] = ep.done, ep.events
+            if multi:
+                k, m = ep.extras["action_keys"], ep.extras["action_mouse"]
+                if k.shape[1] != keys.size or m.min() < 0 or m.max() >= mouse.size:
+                    raise DatasetError(f"episode {info.file!r}: action_keys {k.shape} / action_mouse in "
+                                       f"[{m.min()}, {m.max()}] are not the keyboard_mouse space's "
+                                       f"(N, {keys.size}) keys / classes in [0, {mouse.size - 1}]")
+                self.action_keys[sl], self.action_mouse[sl] = k, m
             del ep
         self.frame_episode = np.repeat(np.arange(len(self.episodes)), frames)  # (N,)
         self.is_first = np.zeros(n, bool)
         self.is_first[self.ep_start[:-1]] = True
 
     def _resolve_tasks(self, tasks: list[str] | None) -> tuple[str, ...]:
-        if tasks is None:  # the agent's task ids; a non-Crafter event set uses its own columns
+        if tasks is None:  # module docstring, "Tasks": Crafter → AGENT_TASKS; VPT → its 20 columns
             return AGENT_TASKS if set(AGENT_TASKS) <= set(self.event_names) else self.event_names
         unknown = [t for t in tasks if t not in self.event_names]
         if unknown:
@@ -194,6 +236,14 @@ class SequenceLoader:
         return labeled
 
     # ------------------------------------------------------------------ sampling
+
+    def action_value(self, idx: np.ndarray, mask: np.ndarray) -> ActionArrays:
+        """Action labels at global frame indices `idx` (any shape L) in the value format of
+        `self.action_space` (module docstring), zeroed where `mask` (shape L) is False."""
+        if self.action_space.name == "crafter":
+            return np.where(mask, self.action[idx], 0)
+        return {"keys": self.action_keys[idx] & mask[..., None],
+                "mouse": np.where(mask, self.action_mouse[idx], 0)}
 
     def windows(self, T: int) -> _Windows:
         if T not in self._windows:
@@ -240,7 +290,7 @@ class SequenceLoader:
         mask = self.action_mask_frames[idx]
         out = {
             "image": self.image[idx],
-            "action": np.where(mask, self.action[idx], 0),
+            "action": self.action_value(idx, mask),
             "action_mask": mask,
             "reward": self.reward[idx],
             "done": self.done[idx],
@@ -252,10 +302,7 @@ class SequenceLoader:
             "episode": episode.astype(np.int64),
             "start": s["start"] - self.ep_start[episode],
         }
-        batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
-        if self.device is not None:
-            batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-        return batch
+        return {k: to_torch(v, self.device) for k, v in out.items()}
 
     def iterate(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
         """Batches `start, start+1, …` (resume a run at its step: `iterate(step)`)."""
@@ -274,4 +321,5 @@ class SequenceLoader:
     def __repr__(self) -> str:
         return (f"SequenceLoader({str(self.dataset.root)!r}, split={self.split!r}, "
                 f"episodes={len(self.episodes)}, frames={self.frames}, labeled={int(self.labeled.sum())}, "
+                f"action_space={self.action_space.name}, "
                 f"tasks={len(self.tasks)}, B={self.cfg.batch_size}, T={self.cfg.seq_len}/{self.cfg.long_seq_len})")

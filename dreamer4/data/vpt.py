@@ -40,9 +40,10 @@ that first appears later rose from 0). `TASK_RULES` maps them to the 20 tasks of
 Domain split (appendix A): a recording with any item event (mine/craft/use/pickup/drop/break) of
 a Nether/End item (`NETHER_END_ITEMS`, deliberately inclusive) is 'nether', else 'overworld'.
 Subsets 6–7 (long free play) are not eligible for that split (`SPLIT_SUBSETS`); import them into
-the general dataset only (`VPTConfig.subsets`). Train/holdout: 90/10 by 5-minute chunk, from a
-hash of the chunk id (the recording id minus a `.chunk_NNN`-style suffix of re-cut files), so it
-never splits a chunk and never changes when a dataset grows.
+the general dataset only (`vpt.subsets`; the section is `dreamer4.config.VPTConfig`, re-exported
+here). Train/holdout: 90/10 by 5-minute chunk, from a hash of the chunk id (the recording id minus
+a `.chunk_NNN`-style suffix of re-cut files), so it never splits a chunk and never changes when a
+dataset grows.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ import hashlib
 import json
 import math
 import re
+import typing
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,7 +62,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from dreamer4.config import ConfigError
+from dreamer4.config import VPTConfig, VPTSubset  # noqa: F401  (VPTConfig: re-exported)
 from dreamer4.envs.tasks import MILESTONE_NAMES, PAPER_TASKS
 
 FPS = 20
@@ -69,6 +71,7 @@ GUI_REFERENCE_HEIGHT = 720  # jsonl mouse.x / mouse.y are in a 720-pixel-high GU
 
 # VPT subsets ("data/6.xx" ... "data/10.xx"); 6–7 are long free play, excluded from the domain split.
 SUBSETS = (6, 7, 8, 9, 10)
+assert SUBSETS == typing.get_args(VPTSubset), "config.VPTSubset must list the VPT subsets"
 SPLIT_SUBSETS = (8, 9, 10)
 
 
@@ -89,39 +92,6 @@ class MismatchError(RecordingError):
 
     def __init__(self, message: str, reason: str = "frame_tick_mismatch"):
         super().__init__(message, reason)
-
-
-# --------------------------------------------------------------------------- config
-
-
-@dataclass
-class VPTConfig:
-    """VPT import (`dreamer4 data import-vpt`). Proposed home: `dreamer4.config.Config.vpt`."""
-
-    height: int = NATIVE_HEIGHT  # stored frame size; below 360×640 frames are resized (INTER_AREA)
-    width: int = NATIVE_WIDTH
-    holdout_frac: float = 0.1  # share of 5-minute chunks in the holdout split (hash of the chunk id)
-    # VPT subsets to import (by the data/<major>.<minor>/ folder). None = everything found, also
-    # recordings outside such folders. Overworld/Nether experiments: [8, 9, 10] (SPLIT_SUBSETS).
-    subsets: list[int] | None = None
-    draw_cursor: bool = True  # draw the mouse cursor on frames with a GUI open (VPT does)
-    fix_stuck_attack: bool = True  # drop an attack button held from the first tick (VPT does)
-    max_recordings: int | None = None  # import only the first n eligible recordings (by id); None = all
-    # A corrupt file or a frames/ticks disagreement: "skip" lists it in the report; "error" stops.
-    on_error: Literal["skip", "error"] = "skip"
-    workers: int = 1  # spawned import processes; ≤ 1 imports in the calling process
-
-    def __post_init__(self):
-        if self.height < 1 or self.width < 1:
-            raise ConfigError(f"vpt.height={self.height} and vpt.width={self.width} must be ≥ 1")
-        if not 0.0 <= self.holdout_frac <= 1.0:
-            raise ConfigError(f"vpt.holdout_frac={self.holdout_frac} must lie in [0, 1]")
-        if self.subsets is not None and not set(self.subsets) <= set(SUBSETS):
-            raise ConfigError(f"vpt.subsets={self.subsets} must be a subset of {list(SUBSETS)}")
-        if self.max_recordings is not None and self.max_recordings < 0:
-            raise ConfigError(f"vpt.max_recordings={self.max_recordings} must be ≥ 0 (None = all)")
-        if self.on_error not in ("skip", "error"):
-            raise ConfigError(f"vpt.on_error={self.on_error!r} is not one of 'skip', 'error'")
 
 
 # --------------------------------------------------------------------------- keys

@@ -296,48 +296,49 @@ def label_stats(dataset, loader_cfg) -> dict:
 
 @dataclass
 class Windows:
-    """N holdout windows of one domain: T = context + horizon frames each."""
+    """N holdout windows (of every evaluation domain, domain after domain): T = context + horizon
+    frames each. All domains are generated in the same batches."""
 
-    domain: str
     context: int
     horizon: int
-    ids: list[str]  # "<episode file>@<start>"
+    domain: list[str]  # (N,) the window's domain
+    ids: list[str]  # (N,) "<episode file>@<start>"
     z: np.ndarray  # (N, T, N_b, D_b) float32 cached latents
     image: np.ndarray  # (N, T, H, W, 3) uint8 recorded frames
     action: np.ndarray  # (N, T) int64; action[t] produced frame t
     mask: np.ndarray  # (N, T) bool; False only at an episode's reset frame
 
 
-def holdout_windows(dataset, latents_dir: str | Path, domain: str, n: int, context: int, horizon: int) -> Windows:
-    """`n` windows evenly spread over every valid window of the domain's holdout episodes (all of
-    them if fewer), deterministic: the same windows for every model."""
+def holdout_windows(dataset, latents_dir: str | Path, domains: Iterable[str], n: int, context: int,
+                    horizon: int) -> Windows:
+    """Per domain, `n` windows evenly spread over every valid window of its holdout episodes (all
+    of them if fewer); deterministic, so every model sees the same windows."""
     from dreamer4.train.dynamics import latent_file
 
     T = context + horizon
-    eps = [e for e in dataset.select("holdout", [domain]) if e.frames >= T]
-    if not eps:
-        longest = max((e.frames for e in dataset.select("holdout", [domain])), default=0)
-        raise ValueError(f"no {domain} holdout episode has {T} frames (context {context} + horizon {horizon}); "
-                         f"longest has {longest}: collect longer episodes or shorten the protocol")
-    cum = np.concatenate([[0], np.cumsum([e.frames - T + 1 for e in eps])])
-    ranks = np.linspace(0, cum[-1] - 1, num=min(n, int(cum[-1]))).round().astype(np.int64)
-    which = np.searchsorted(cum, ranks, side="right") - 1
-    starts = ranks - cum[which]
-    out = {"ids": [], "z": [], "image": [], "action": [], "mask": []}
-    cache: dict[int, tuple] = {}
-    for e_idx, s in zip(which.tolist(), starts.tolist()):
-        if e_idx not in cache:
-            info = eps[e_idx]
-            ep = dataset.read(info)
-            cache = {e_idx: (info, ep, np.load(latent_file(latents_dir, info.file)))}  # episodes come in order
-        info, ep, z = cache[e_idx]
-        sl = slice(s, s + T)
-        out["ids"].append(f"{info.file}@{s}")
-        out["z"].append(z[sl])
-        out["image"].append(ep.image[sl])
-        out["action"].append(ep.action[sl])
-        out["mask"].append(np.arange(s, s + T) != 0)
-    return Windows(domain=domain, context=context, horizon=horizon, ids=out["ids"],
+    out = {"domain": [], "ids": [], "z": [], "image": [], "action": [], "mask": []}
+    for domain in domains:
+        eps = [e for e in dataset.select("holdout", [domain]) if e.frames >= T]
+        if not eps:
+            longest = max((e.frames for e in dataset.select("holdout", [domain])), default=0)
+            raise ValueError(f"no {domain} holdout episode has {T} frames (context {context} + horizon {horizon}); "
+                             f"the longest has {longest}: collect longer episodes or shorten the protocol")
+        cum = np.concatenate([[0], np.cumsum([e.frames - T + 1 for e in eps])])
+        ranks = np.linspace(0, cum[-1] - 1, num=min(n, int(cum[-1]))).round().astype(np.int64)
+        which = np.searchsorted(cum, ranks, side="right") - 1
+        loaded = (-1, None, None)
+        for e_idx, s in zip(which.tolist(), (ranks - cum[which]).tolist()):
+            if loaded[0] != e_idx:  # ranks ascend, so each episode is read once
+                info = eps[e_idx]
+                loaded = (e_idx, dataset.read(info), np.load(latent_file(latents_dir, info.file)))
+            _, ep, z = loaded
+            out["domain"].append(domain)
+            out["ids"].append(f"{eps[e_idx].file}@{s}")
+            out["z"].append(z[s:s + T])
+            out["image"].append(ep.image[s:s + T])
+            out["action"].append(ep.action[s:s + T])
+            out["mask"].append(np.arange(s, s + T) != 0)
+    return Windows(context=context, horizon=horizon, domain=out["domain"], ids=out["ids"],
                    **{k: np.stack(out[k]) for k in ("z", "image", "action", "mask")})
 
 
@@ -346,21 +347,22 @@ def _batches(n: int, size: int):
         yield slice(i, min(i + size, n))
 
 
-def _scores(pixels, truth) -> dict:
-    """Per-frame PSNR / SSIM of uint8 (B, H, h, w, 3) → per-window means and per-step values."""
+def _summarise(pixels: list[np.ndarray], win: Windows) -> dict:
+    """uint8 frames (N, H, h, w, 3) in batches → per domain: PSNR / SSIM per frame against the
+    recorded frames, averaged per window (the values the bootstrap resamples) and per step."""
     from dreamer4.metrics.image import psnr, ssim
 
-    p, s = psnr(pixels, truth, cap_db=100.0), ssim(pixels, truth)  # (B, H) each
-    return {"psnr": p, "ssim": s}
-
-
-def _summarise(per_frame: dict[str, list[np.ndarray]], win: Windows) -> dict:
-    out = {"windows": len(win.ids), "window_ids": win.ids}
-    for m in METRICS:
-        v = np.concatenate(per_frame[m])  # (N, H)
-        out[m] = float(v.mean())
-        out[f"{m}_per_window"] = v.mean(1).tolist()
-        out[f"{m}_by_step"] = v.mean(0).tolist()
+    pix, truth = np.concatenate(pixels), win.image[:, win.context:]
+    per_frame = {"psnr": psnr(pix, truth, cap_db=100.0), "ssim": ssim(pix, truth)}  # (N, H) each
+    out = {}
+    for d in dict.fromkeys(win.domain):
+        sel = np.array([x == d for x in win.domain])
+        entry = {"windows": int(sel.sum()), "window_ids": [i for i, x in zip(win.ids, win.domain) if x == d]}
+        for m, v in per_frame.items():
+            entry[m] = float(v[sel].mean())
+            entry[f"{m}_per_window"] = v[sel].mean(1).tolist()
+            entry[f"{m}_by_step"] = v[sel].mean(0).tolist()
+        out[d] = entry
     return out
 
 
@@ -373,40 +375,37 @@ def tokenizer_ceiling(tok, win: Windows, batch: int) -> dict:
     from dreamer4.tokenizer import to_uint8
 
     device = next(tok.parameters()).device
-    C, per = win.context, {m: [] for m in METRICS}
+    C, pixels = win.context, []
     for sl in _batches(len(win.ids), batch):
         z = torch.from_numpy(win.z[sl]).to(device)
         dec = StreamDecoder(tok, z.shape[0])
         dec.prefill(z[:, :C])
-        pix = torch.cat([dec(z[:, t:t + 1]) for t in range(C, C + win.horizon)], dim=1)
-        for m, v in _scores(to_uint8(pix).cpu(), win.image[sl, C:]).items():
-            per[m].append(v)
-    return _summarise(per, win)
+        pixels.append(to_uint8(torch.cat([dec(z[:, t:t + 1]) for t in range(C, C + win.horizon)], dim=1)).cpu().numpy())
+    return _summarise(pixels, win)
 
 
 def generate_scores(model, tok, cfg: Config, win: Windows, *, actions: bool, batch: int, seed: int) -> dict:
-    """The protocol for one model on one domain's windows (module docstring, step 3)."""
+    """The protocol for one model (module docstring, step 3); `actions=False`: unlabeled throughout."""
     import torch
 
     from dreamer4.sampling import InteractiveSampler, StreamDecoder
     from dreamer4.tokenizer import to_uint8
 
     device = next(model.parameters()).device
-    C, H, per = win.context, win.horizon, {m: [] for m in METRICS}
+    C, H, pixels = win.context, win.horizon, []
     for k, sl in enumerate(_batches(len(win.ids), batch)):
         z = torch.from_numpy(win.z[sl]).to(device)
         a = torch.from_numpy(win.action[sl]).to(device)
         mask = torch.from_numpy(win.mask[sl]).to(device)
         B = z.shape[0]
-        g = torch.Generator(device=device).manual_seed(seed + k)  # same noise for every model
+        g = torch.Generator(device=device).manual_seed(seed + k)  # the same noise for every model
         sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=StreamDecoder(tok, B))
         out = sampler.generate(
             H, batch_size=B, context=z[:, :C] if C else None,
             context_action=a[:, :C] if actions and C else None, context_mask=mask[:, :C] if actions and C else None,
             actions=a[:, C:] if actions else None, generator=g, decode=True)
-        for m, v in _scores(to_uint8(out["pixels"]).cpu(), win.image[sl, C:]).items():
-            per[m].append(v)
-    return _summarise(per, win)
+        pixels.append(to_uint8(out["pixels"]).cpu().numpy())
+    return _summarise(pixels, win)
 
 
 # --------------------------------------------------------------------------- shared stages and rows
@@ -436,12 +435,10 @@ def prepare_shared(tok_cfg: Config, protocol: dict, eval_domains: Iterable[str],
     device = resolve_device(tok_cfg.train.device)
     tok, tok_info = load_tokenizer(tok_dir, tok_cfg, device)
     C = measured_protocol(protocol, tok_cfg)["context"]
-    windows, ceiling = {}, {}
-    for d in eval_domains:
-        progress(f"stage windows ({d})")
-        windows[d] = holdout_windows(ds, lat_dir, d, protocol["windows"], C, protocol["horizon"])
-        ceiling[d] = {k: v for k, v in tokenizer_ceiling(tok, windows[d], protocol["batch"]).items()
-                      if k in ("psnr", "ssim", "windows")}
+    progress("stage evaluation windows")
+    windows = holdout_windows(ds, lat_dir, eval_domains, protocol["windows"], C, protocol["horizon"])
+    ceiling = {d: {k: v[k] for k in ("psnr", "ssim", "windows")}
+               for d, v in tokenizer_ceiling(tok, windows, protocol["batch"]).items()}
     return {"dataset": ds, "data_dir": data_dir, "tokenizer": tok, "tokenizer_info": tok_info,
             "tokenizer_results": json.loads(done.read_text()), "latents_dir": lat_dir, "windows": windows,
             "ceiling": ceiling, "device": device}
@@ -469,11 +466,10 @@ def measure(row: ResolvedRow, shared: dict, out_dir: Path, protocol: dict, progr
     load_model_weights(run_dir / "checkpoints" / "last.pt", model, map_location=device)
     model.eval()
     actions = labels["frames"] > 0  # a model that never saw a label is evaluated without actions
-    domains = {}
-    for d, win in shared["windows"].items():
-        progress(f"evaluate on {d} ({len(win.ids)} windows)")
-        domains[d] = generate_scores(model, shared["tokenizer"], cfg, win, actions=actions,
-                                     batch=protocol["batch"], seed=protocol["seed"])
+    win = shared["windows"]
+    progress(f"evaluate ({len(win.ids)} windows{'' if actions else ', unlabeled'})")
+    domains = generate_scores(model, shared["tokenizer"], cfg, win, actions=actions, batch=protocol["batch"],
+                              seed=protocol["seed"])
     final = record.get("final", {})
     return {
         "psnr": float(np.mean([v for d in domains.values() for v in d["psnr_per_window"]])),
@@ -778,13 +774,24 @@ def _cmd_table(args) -> None:
     print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
 
 
+def _cmd_show(args) -> None:
+    from dreamer4.experiments.spec import format_rows
+
+    spec = load_actgen_spec(args.spec)
+    print(format_rows(spec.spec, resolve_actgen(spec, args.profile, args.overrides), args.profile), end="")
+    p = spec.protocol_at(args.profile)
+    print(f"\nprotocol: {p}\npanels: " + "; ".join(f"{q.id}: {', '.join(q.rows)} on {'+'.join(q.eval_domains)} "
+                                                   f"(0% = {q.zero}, 100% = {q.full})" for q in spec.panels))
+
+
 def add_parser(sub) -> None:
     """Register `actgen run` / `actgen table` on an argparse subparsers object (for `dreamer4.cli`)."""
     from dreamer4.config import PROFILES
 
     grp = sub.add_parser("actgen", help="action generalization (fig:actgen)").add_subparsers(dest="sub", required=True)
     for name, func, text in (("run", _cmd_run, "train and evaluate every row without a current result (resumable)"),
-                             ("table", _cmd_table, "write table.{md,csv,tex} from the result files")):
+                             ("table", _cmd_table, "write table.{md,csv,tex} from the result files"),
+                             ("show", _cmd_show, "resolve the spec at a profile: each row's diff, protocol, panels")):
         p = grp.add_parser(name, help=text)
         p.add_argument("--spec", default=str(SPEC_PATH), help="spec file (default: ablations/actgen.yaml)")
         p.add_argument("--profile", default="small", choices=PROFILES)

@@ -97,19 +97,28 @@ def _dataset(cfg: Config, shared: dict, work_dir: Path):
 
 
 _DATA = ("seed", "data_dir", "env", "contractor", "collect")
+
+
+def _lazy(name: str):
+    """`dreamer4.experiments.measure.<name>`, imported on first call (it pulls in torch; `cascade table`
+    and `spec show` stay light)."""
+
+    def run(*args):
+        from dreamer4.experiments import measure
+
+        return getattr(measure, name)(*args)
+
+    run.__name__ = run.__qualname__ = name
+    return run
+
+
 DEFAULT_STAGES: tuple[Stage, ...] = (
     Stage("dataset", _dataset, _DATA),
-    Stage("tokenizer", Placeholder("shared stage 'tokenizer' (train once, cache latents)", MEASURE_ISSUE,
-                                   "dreamer4.train.tokenizer.train_tokenizer + dreamer4 encode"),
-          _DATA + ("tokenizer",)),
-    Stage("bc_policy", Placeholder("shared stage 'bc_policy' (the fixed behavioural-cloning policy that "
-                                   "chooses actions for every row's FVD videos)", MEASURE_ISSUE),
-          _DATA + ("tokenizer",)),
-    Stage("fvd_reference", Placeholder("shared stage 'fvd_reference' (holdout I3D statistics)", MEASURE_ISSUE,
-                                       "dreamer4.metrics.fvd.holdout_stats"),
-          _DATA + ("tokenizer",)),
+    Stage("tokenizer", _lazy("tokenizer_stage"), _DATA + ("tokenizer",)),
+    Stage("bc_policy", _lazy("bc_policy_stage"), _DATA + ("tokenizer", "dynamics.action_space")),
+    Stage("fvd_reference", _lazy("fvd_reference_stage"), _DATA),
 )
-DEFAULT_MEASURE: Measure = placeholder_measure
+DEFAULT_MEASURE: Measure = _lazy("measure")
 
 
 def _placeholders(measure: Measure, stages: Iterable[Stage]) -> list[str]:

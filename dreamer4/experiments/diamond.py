@@ -62,7 +62,6 @@ from dreamer4.report.tables import DASH, Table, tex_escape, to_csv, to_markdown
 
 SPEC = Path(__file__).resolve().parents[2] / "ablations" / "diamond.yaml"
 ROW_KINDS = ("random", "contractor", "agent", "imagine")
-SPEC_VERSION = 1
 PAPER_NAMES = {"log": "Log", "planks": "Planks", "crafting_table": "Crafting table", "stick": "Stick",
                "wooden_pickaxe": "Wooden pickaxe", "cobblestone": "Cobblestone", "stone_pickaxe": "Stone pickaxe",
                "iron_ore": "Iron ore", "furnace": "Furnace", "iron_ingot": "Iron ingot",
@@ -161,13 +160,16 @@ def _as_overrides(pairs: Sequence[tuple[str, Any]]) -> list[str]:
     return [f"{k}={json.dumps(v)}" for k, v in pairs]
 
 
-def row_config(spec: Spec, row: Row, profile: str, overrides: Sequence[str] = ()) -> Config:
-    """profile → spec `base` → `from` row's overrides → row's → command line."""
+def row_config(spec: Spec, row: Row | None, profile: str, overrides: Sequence[str] = (),
+               files: Sequence[str | Path] = ()) -> Config:
+    """profile → `files` (--config) → spec `base` → `from` row's overrides → row's → command line.
+    `row=None`: the shared base config (data, tokenizer, world model, evaluation settings)."""
     pairs = list(spec.base)
-    if row.source is not None:
+    if row is not None and row.source is not None:
         pairs += list(spec.row(row.source).overrides)
-    pairs += list(row.overrides)
-    return load_config(profile, overrides=_as_overrides(pairs) + list(overrides))
+    if row is not None:
+        pairs += list(row.overrides)
+    return load_config(profile, files=files, overrides=_as_overrides(pairs) + list(overrides))
 
 
 # --------------------------------------------------------------------------- actors
@@ -599,16 +601,19 @@ def _is_current(path: Path, spec: Spec, row: Row, cfg: Config, sha: str | None) 
 
 
 def run(profile: str = "small", spec_path: str | Path = SPEC, overrides: Sequence[str] = (),
-        rows: Sequence[str] | None = None, out: str | Path | None = None, progress: bool = True) -> dict:
+        rows: Sequence[str] | None = None, out: str | Path | None = None, progress: bool = True,
+        files: Sequence[str | Path] = ()) -> dict:
     """`dreamer4 diamond eval`: train what is missing, evaluate, write tables (module docstring).
-    `rows`: row ids to (re)evaluate (default all); tables show every row with a current result."""
+    `rows`: row ids to (re)evaluate (default all); tables show every row with a current result.
+    `files` / `overrides`: the command line's --config files and key=value overrides (applied to
+    every row, after the spec's)."""
     from dreamer4.train.loop import resolve_device
 
     t_start = time.perf_counter()
     spec = load_spec(spec_path)
     selected = [spec.row(r) for r in rows] if rows else list(spec.rows)
-    cfgs = {r.id: row_config(spec, r, profile, overrides) for r in spec.rows}
-    base = load_config(profile, overrides=_as_overrides(spec.base) + list(overrides))
+    cfgs = {r.id: row_config(spec, r, profile, overrides, files) for r in spec.rows}
+    base = row_config(spec, None, profile, overrides, files)
     out = Path(out) if out is not None else Path("results") / "diamond" / profile
     d = base.diamond
     seeds = [d.seed + i for i in range(d.episodes)]
@@ -702,9 +707,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--spec", default=str(SPEC))
     p.add_argument("--rows", nargs="*", default=None, help="row ids (default: all)")
     p.add_argument("--out", default=None, help="default: results/diamond/<profile>")
+    p.add_argument("--config", action="append", default=[], metavar="FILE", help="YAML overlay")
     p.add_argument("overrides", nargs="*", metavar="key=value")
     args = p.parse_args(argv)
-    report = run(args.profile, args.spec, args.overrides, args.rows, args.out)
+    report = run(args.profile, args.spec, args.overrides, args.rows, args.out, files=args.config)
     for c in report["claims"]:
         print(f"{c['verdict']:>14}: {c['name']} ({c['detail']})")
     print(f"→ {report['out']} in {report['wall_s']:.0f}s (evaluated {report['evaluated']}, reused {report['reused']})")

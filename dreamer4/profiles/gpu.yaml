@@ -1,4 +1,5 @@
 # gpu: one GPU, hours; closer to the paper's quality regime.
+# Real Minecraft (VPT) at 144×256: add `--config dreamer4/profiles/vpt_gpu.yaml` (docs/vpt.md).
 collect: {episodes: 1024, length: 2000, workers: 8}
 loader: {batch_size: 32, seq_len: 32, long_seq_len: 96, long_every: 10}
 tokenizer:

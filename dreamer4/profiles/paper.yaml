@@ -18,7 +18,8 @@ train: {steps: 1000000, precision: bf16}
 # dynamics (paper appendix A): the 512×16 bottleneck reshaped to N_z = 256 tokens × 32 channels,
 # context C = 192, ~1.6B parameters (width 2048, 36 layers, GQA 16/4, long context every 4 layers).
 # Registers: the paper does not give S_r; 8 here. The paper's Minecraft action space is
-# `keyboard_mouse`; the suite's data is Crafter, so the profile keeps `crafter`.
+# `keyboard_mouse`; the suite's data is Crafter, so the profile keeps `crafter`. For the VPT
+# data add `--config dreamer4/profiles/vpt_paper.yaml` (docs/vpt.md).
 dynamics:
   spatial_tokens: 256
   registers: 8
