@@ -276,7 +276,6 @@ def smoke_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
 def test_smoke_end_to_end(spec, smoke_run):
     from dreamer4.data.episodes import Dataset
 

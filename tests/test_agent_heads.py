@@ -1,7 +1,5 @@
 """Agent tokens and heads: isolation, MTP alignment, distributions, loading, rollouts, acting."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -148,6 +146,24 @@ def test_phase2_masks_bc_on_relevant_dynamics_on_uniform():
     scratch = smoke_cfg("agent.world_model=false")
     terms, _ = agent_forward(model, dict(base, relevant=torch.ones(2, dtype=torch.bool)), scratch, torch.device("cpu"))
     assert set(terms) == {"bc", "reward"}
+
+
+def test_phase2_terms_for_keyboard_mouse_actions():
+    """The VPT action space: 23 binary keys + a 121-way mouse, as the loader's dict batches hold them."""
+    cfg = smoke_cfg("dynamics.action_space=keyboard_mouse", "vpt.height=64", "vpt.width=64")
+    model = model_for(cfg)
+    assert model.heads.task.num_tasks == 20  # the paper's tasks, the ids of a VPT import
+    B, T = 2, 4
+    g = torch.Generator().manual_seed(0)
+    batch = {"z": torch.rand(B, T, 8, 8, generator=g) * 2 - 1,
+             "action": {"keys": torch.rand(B, T, 23, generator=g) < 0.2, "mouse": torch.randint(0, 121, (B, T), generator=g)},
+             "action_mask": torch.ones(B, T, dtype=torch.bool), "task": torch.tensor([0, 19]),
+             "task_reward": torch.zeros(B, T), "relevant": torch.tensor([True, False]),
+             "single_image": torch.zeros(B, dtype=torch.bool)}
+    terms, _ = agent_forward(model, batch, cfg, torch.device("cpu"))
+    assert set(terms) == {"dynamics", "bc", "reward"} and all(torch.isfinite(v) for v in terms.values())
+    sum(terms.values()).backward()
+    assert model.heads.policy.out[0].weight.grad is not None
 
 
 # --------------------------------------------------------------------------- distributions

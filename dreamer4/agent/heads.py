@@ -31,7 +31,7 @@ from dreamer4.actions import ActionSpace, ActionValue
 from dreamer4.agent import losses as L
 from dreamer4.config import AgentConfig, Config, ConfigError, DynamicsConfig
 from dreamer4.dynamics import DynamicsModel, DynamicsOutput
-from dreamer4.envs.tasks import AGENT_TASKS
+from dreamer4.envs.tasks import AGENT_TASKS, PAPER_TASKS
 from dreamer4.nn.norms import RMSNorm
 
 
@@ -155,7 +155,7 @@ class PolicyHead(MTPHead):
 class AgentHeads(nn.Module):
     """Task embedding + policy (MTP), reward (MTP, twohot) and value (twohot) heads."""
 
-    def __init__(self, space: ActionSpace, width: int, cfg: AgentConfig, num_tasks: int = len(AGENT_TASKS)):
+    def __init__(self, space: ActionSpace, width: int, cfg: AgentConfig, num_tasks: int):
         super().__init__()
         self.cfg = cfg
         F = cfg.tokens * width
@@ -183,6 +183,12 @@ class AgentHeads(nn.Module):
 # --------------------------------------------------------------------------- world model + agent
 
 
+def task_names(action_space: str) -> tuple[str, ...]:
+    """The tasks whose positions are the loader's task ids (docs/data.md "Tasks"): Crafter datasets
+    use `envs.tasks.AGENT_TASKS` (22 achievements), keyboard/mouse (VPT) imports the paper's 20 tasks."""
+    return AGENT_TASKS if action_space == "crafter" else PAPER_TASKS
+
+
 def agent_dynamics_config(cfg: Config) -> DynamicsConfig:
     """`cfg.dynamics` with the agent slot the agent phases need (`agent.tokens` tokens)."""
     A = cfg.agent.tokens
@@ -207,7 +213,7 @@ class AgentModel(nn.Module):
         dyn = DynamicsModel(latent_tokens=cfg.tokenizer.num_latents, latent_dim=cfg.tokenizer.bottleneck_dim,
                             k_max=cfg.objective.k_max,
                             **{f.name: getattr(dc, f.name) for f in dataclasses.fields(DynamicsConfig)})
-        return cls(dyn, AgentHeads(dyn.space, dyn.width, cfg.agent))
+        return cls(dyn, AgentHeads(dyn.space, dyn.width, cfg.agent, len(task_names(dc.action_space))))
 
     @property
     def space(self) -> ActionSpace:

@@ -80,6 +80,9 @@ _MAKE_MILESTONE = {"wood_pickaxe": "wood_pickaxe", "stone_pickaxe": "stone_picka
 _STATION_REACH = 30  # path cost up to which an existing table/furnace is reused, not rebuilt
 _PLAN_AGE = 40  # steps after which a cached path is recomputed
 _COOLDOWN = 20  # steps a goal without a path is skipped
+import os as _os
+_NIGHT_DUSK = float(_os.environ.get("CT_DUSK", 0.85))
+_NIGHT_DAWN = float(_os.environ.get("CT_DAWN", 0.8))
 
 
 @dataclass
@@ -267,7 +270,7 @@ class Contractor:
         # and every fresh zombie lands a hit before it can be killed. So the dusk-to-dawn part
         # of Crafter's 300-step day (light < 0.85 falling, < 0.8 rising; ~60%) is spent
         # sealed in, sleeping while energy is short; drink and food are topped up before.
-        self._night = light < (0.85 if self._dusk else 0.8)
+        self._night = light < (_NIGHT_DUSK if self._dusk else _NIGHT_DAWN)
         if s.inv["health"] < self._health:
             self._hurt_t = self._t
         self._health = s.inv["health"]

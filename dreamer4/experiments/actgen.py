@@ -39,6 +39,7 @@ Dimension letters: N windows, T = C + H frames per window, B windows per generat
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -57,7 +58,6 @@ from dreamer4.experiments.cascade import (
     read_result,
     result_path,
     results_dir,
-    spec_relpath,
     staleness,
 )
 from dreamer4.experiments.spec import (
@@ -72,6 +72,7 @@ from dreamer4.experiments.spec import (
     resolve,
     select,
 )
+from dreamer4.io import atomic_write_json, atomic_write_text
 
 SPEC_PATH = REPO_ROOT / "ablations" / "actgen.yaml"
 TOTAL_HOURS = 2541  # the VPT dataset of the paper's §4.3
@@ -414,8 +415,6 @@ def generate_scores(model, tok, cfg: Config, win: Windows, *, actions: bool, bat
 def prepare_shared(tok_cfg: Config, protocol: dict, eval_domains: Iterable[str], data_dir: Path, work_dir: Path,
                    progress: Callable) -> dict:
     """Dataset (both domains), tokenizer, latent cache, evaluation windows and their ceiling."""
-    import json
-
     from dreamer4.data.collect import collect
     from dreamer4.train.encode import encode_dataset, load_tokenizer
     from dreamer4.train.loop import resolve_device
@@ -446,8 +445,6 @@ def prepare_shared(tok_cfg: Config, protocol: dict, eval_domains: Iterable[str],
 
 def measure(row: ResolvedRow, shared: dict, out_dir: Path, protocol: dict, progress: Callable) -> dict:
     """Train the row's dynamics model (resumable) and evaluate it on every evaluation domain."""
-    import json
-
     from dreamer4.dynamics import DynamicsModel
     from dreamer4.train.checkpoint import load_model_weights
     from dreamer4.train.dynamics import train_dynamics
@@ -549,8 +546,6 @@ def run_actgen(profile: str, spec_path: str | Path = SPEC_PATH, rows: Iterable[s
         metrics = measure(row, shared, root / f"{row.id}-{row.config_hash}", protocol, progress)
         record = make_record(spec.spec, profile, row, metrics, time.perf_counter() - t0)
         record["protocol"] = measured_protocol(protocol, row.config)
-        from dreamer4.io import atomic_write_json
-
         atomic_write_json(result_path(results_root, spec.spec, profile, row.id), record)
         records[row.id] = record
         progress.end_row()
@@ -737,7 +732,6 @@ def build_table(spec: ActgenSpec, profile: str, rows: list[ResolvedRow], records
 def write_tables(profile: str, spec_path: str | Path = SPEC_PATH, results_root: str | Path = "results",
                  overrides: Iterable[str] = ()) -> dict[str, Path]:
     """Write table.md / table.csv / table.tex from the result files that are current."""
-    from dreamer4.io import atomic_write_text
     from dreamer4.report.tables import to_csv, to_latex, to_markdown
 
     spec = load_actgen_spec(spec_path)

@@ -144,11 +144,15 @@ class TokenizerArtifacts:
 
 
 def tokenizer_config(cfg: Config) -> Config:
-    """The tokenizer run's config: the profile's, with the data, tokenizer, seed and folders of `cfg`
-    (the sections the stage declares; see the module docstring for why not the row's `train`)."""
+    """The tokenizer run's config: the profile's, with the data, tokenizer, seed, folders, optimizer and
+    loop settings (precision, threads, …) of `cfg`, but the profile's own `train.steps` and
+    `train.time_budget_s` (the spec's budget is the rows'), and the profile's `loader` (rows change it;
+    the tokenizer draws its own clips anyway). See the module docstring."""
     base = load_config(cfg.profile)
+    train = dataclasses.replace(cfg.train, steps=base.train.steps, time_budget_s=base.train.time_budget_s)
     return dataclasses.replace(base, seed=cfg.seed, data_dir=cfg.data_dir, runs_dir=cfg.runs_dir, env=cfg.env,
-                               contractor=cfg.contractor, collect=cfg.collect, tokenizer=cfg.tokenizer)
+                               contractor=cfg.contractor, collect=cfg.collect, tokenizer=cfg.tokenizer,
+                               optim=cfg.optim, train=train)
 
 
 def _current(results: Path, cfg_hash: str) -> dict | None:
@@ -486,8 +490,6 @@ def measure(row: ResolvedRow, shared: dict, out_dir: Path) -> dict:
 
     cfg, progress = row.config, shared["progress"]
     tok: TokenizerArtifacts = shared["tokenizer"]
-    if config_hash(cfg.tokenizer) != config_hash(tokenizer_config(cfg).tokenizer):  # pragma: no cover
-        raise ValueError("row's tokenizer config differs from the shared tokenizer's")
     prot, device = protocol(cfg), resolve_device(cfg.train.device)
     _set_threads(cfg)
     t0 = time.perf_counter()

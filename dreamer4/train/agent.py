@@ -49,7 +49,7 @@ from dreamer4.agent.imagination import imagination_loss, rollout
 from dreamer4.agent.policy import observation_signal
 from dreamer4.config import Config, ConfigError, run_record
 from dreamer4.data.episodes import DatasetError
-from dreamer4.objectives import dynamics_loss
+from dreamer4.objectives import corrupt, dynamics_loss
 from dreamer4.tokenizer import Tokenizer
 from dreamer4.train.logging import RunDir, read_metrics
 from dreamer4.train.loop import RunningRMS, resolve_device, train_loop, weighted_sum
@@ -122,6 +122,13 @@ def holdout_batch(cfg: Config, loader_cfg, data_dir: Path, latents_dir: Path | N
 # --------------------------------------------------------------------------- Phase 2 terms
 
 
+def to_device(value, device):
+    """A tensor or a dict of tensors (multi-component actions) on `device`."""
+    if isinstance(value, dict):
+        return {k: v.to(device) for k, v in value.items()}
+    return value.to(device)
+
+
 def _mtp_action(space, action, distances, valid):
     """MTP targets of an action value (tensor or dict per component) and their mask."""
     values = space.normalize(action)
@@ -137,8 +144,7 @@ def agent_terms(model: AgentModel, h: torch.Tensor, batch: dict, cfg: Config) ->
     heads, space = model.heads, model.space
     B, T = h.shape[:2]
     relevant = batch["relevant"].to(h.device).bool()
-    action = batch["action"]
-    action = {k: v.to(h.device) for k, v in action.items()} if isinstance(action, dict) else action.to(h.device)
+    action = to_device(batch["action"], h.device)
     valid = batch["action_mask"].to(h.device).bool()
     targets, mask = _mtp_action(space, action, heads.policy.distances, valid)
     mask = mask & relevant[:, None, None]
@@ -180,7 +186,7 @@ def agent_forward(model: AgentModel, batch: dict, cfg: Config, device: torch.dev
     z1 = batch["z"].to(device).float()
     B, T = z1.shape[:2]
     task = batch["task"].to(device)
-    action = batch["action"].to(device)
+    action = to_device(batch["action"], device)
     amask = batch["action_mask"].to(device)
     single = batch["single_image"].to(device)
     captured: dict[str, torch.Tensor] = {}
@@ -213,10 +219,9 @@ def evaluate_agent(model: AgentModel, holdout: dict, cfg: Config, device: torch.
     z1 = holdout["z"].to(device).float()
     B, T = z1.shape[:2]
     tau = torch.full((B, T), observation_signal(cfg), device=device)
-    z = z1 if float(tau[0, 0]) >= 1.0 else (1 - tau[..., None, None]) * torch.randn(
-        z1.shape, generator=g, device=device) + tau[..., None, None] * z1
+    z = corrupt(z1, torch.randn(z1.shape, generator=g, device=device), tau)  # τ = 1: z1 itself
     d = torch.full((B, T), 1.0 / cfg.objective.k_max, device=device)
-    _, h = model(z, tau, d, holdout["task"].to(device), holdout["action"].to(device),
+    _, h = model(z, tau, d, holdout["task"].to(device), to_device(holdout["action"], device),
                  holdout["action_mask"].to(device))
     terms, metrics = agent_terms(model, h.float(), holdout, cfg)
     result = {f"holdout_{k}": float(v) for k, v in {**terms, **metrics}.items()}
@@ -349,8 +354,10 @@ def evaluate_imagine(model: AgentModel, prior, holdout: dict, cfg: Config, devic
     """Rollouts from fixed holdout contexts with a fixed generator: imagined return, reward, PMPO stats."""
     g = torch.Generator(device=device).manual_seed(cfg.seed + 2)
     Tc = cfg.imagine.context
+    action = to_device(holdout["action"], device)
+    action = {k: v[:, :Tc] for k, v in action.items()} if isinstance(action, dict) else action[:, :Tc]
     out = rollout(model, cfg.objective, cfg.sampling, holdout["z"][:, :Tc].to(device).float(),
-                  holdout["task"].to(device), cfg.imagine.horizon, context_action=holdout["action"][:, :Tc].to(device),
+                  holdout["task"].to(device), cfg.imagine.horizon, context_action=action,
                   context_mask=holdout["action_mask"][:, :Tc].to(device), generator=g)
     loss = imagination_loss(model, prior, out["features"], out["action"], cfg.agent)
     return {f"holdout_{k}": float(v) for k, v in {**loss.terms, **loss.metrics}.items()}
@@ -371,7 +378,7 @@ def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent
     def step_fn(batch: dict) -> dict:
         model.dynamics.eval()
         out = rollout(model, cfg.objective, cfg.sampling, batch["z"].to(device).float(), batch["task"].to(device),
-                      ic.horizon, context_action=batch["action"].to(device),
+                      ic.horizon, context_action=to_device(batch["action"], device),
                       context_mask=batch["action_mask"].to(device))
         loss = imagination_loss(model, prior, out["features"], out["action"], cfg.agent, ic.policy_scale,
                                 ic.value_scale)
