@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 PROFILE ?= small
 STAMP   := .venv/.installed
 
-.PHONY: install test bench table-ablations clean-venv
+.PHONY: install test bench table-ablations table-diamond clean-venv
 
 install: $(STAMP)
 
@@ -25,6 +25,10 @@ bench: install
 table-ablations: install
 	$(PY) -m dreamer4 cascade run --profile $(PROFILE)
 	$(PY) -m dreamer4 cascade table --profile $(PROFILE)
+
+# The offline diamond challenge (tab:rl_success, tab:rl_timing).
+table-diamond: install
+	$(PY) -m dreamer4 diamond eval --profile $(PROFILE)
 
 clean-venv:
 	rm -rf .venv

@@ -79,6 +79,29 @@ def _cmd_train_dynamics(args):
                    data_dir=args.data, init_from=args.init_from)
 
 
+def _cmd_train_agent(args):
+    from dreamer4.train.agent import train_agent
+
+    train_agent(_config(args), run_dir=args.run_dir, data_dir=args.data, tokenizer_dir=args.tokenizer,
+                dynamics_ckpt=args.dynamics, latents_dir=args.latents)
+
+
+def _cmd_train_imagine(args):
+    from dreamer4.train.agent import train_imagine
+
+    train_imagine(_config(args), run_dir=args.run_dir, agent_ckpt=args.agent, data_dir=args.data,
+                  tokenizer_dir=args.tokenizer, latents_dir=args.latents)
+
+
+def _cmd_diamond_eval(args):
+    from dreamer4.experiments.diamond import run
+
+    report = run(args.profile, args.spec, args.overrides, args.rows, args.out, files=args.config)
+    for claim in report["claims"]:
+        print(f"{claim['verdict']:>14}: {claim['name']} ({claim['detail']})")
+    print(f"→ {report['out']}")
+
+
 def _cmd_encode(args):
     from dreamer4.train.encode import encode_dataset
 
@@ -184,6 +207,25 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", default=None, help="dataset folder (actions, splits)")
     t.add_argument("--init-from", default=None, help="checkpoint to start from (long-only finetuning)")
     t.set_defaults(func=_cmd_train_dynamics)
+
+    t = train.add_parser("agent", help="phase 2: finetune the world model with BC + reward heads")
+    _add_common(t)
+    for flag in ("--run-dir", "--data", "--tokenizer", "--dynamics", "--latents"):
+        t.add_argument(flag, default=None)
+    t.set_defaults(func=_cmd_train_agent)
+    t = train.add_parser("imagine", help="phase 3: imagination training with PMPO")
+    _add_common(t)
+    for flag in ("--run-dir", "--agent", "--data", "--tokenizer", "--latents"):
+        t.add_argument(flag, default=None)
+    t.set_defaults(func=_cmd_train_imagine)
+
+    dia = sub.add_parser("diamond", help="offline diamond challenge").add_subparsers(dest="sub", required=True)
+    d = dia.add_parser("eval", help="train what is missing, evaluate every agent row, write the tables")
+    _add_common(d)
+    d.add_argument("--spec", default="ablations/diamond.yaml")
+    d.add_argument("--rows", nargs="*", default=None, metavar="ID")
+    d.add_argument("--out", default=None)
+    d.set_defaults(func=_cmd_diamond_eval)
 
     enc = sub.add_parser("encode", help="cache a dataset's tokenizer latents")
     _add_common(enc)

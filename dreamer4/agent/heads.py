@@ -1,7 +1,8 @@
 """Agent tokens and heads on the world model (paper §3.3 "Imagination Training", `eq:bcrm`).
 
-- `TaskEmbedding`: the agent tokens' input. One-hot task over `envs.tasks.AGENT_TASKS` → linear →
-  A tokens of width D (the paper uses one-hot indicators and notes text embeddings would do).
+- `TaskEmbedding`: the agent tokens' input. One-hot task over the loader's task ids (`task_names`:
+  `envs.tasks.AGENT_TASKS` for Crafter, the paper's 20 tasks for VPT imports) → linear → A tokens of
+  width D (the paper uses one-hot indicators and notes text embeddings would do).
   `task_input="none"` (the no-task variants) zeroes the one-hot, so the tokens get only the
   linear layer's bias: one learned constant, the same for every task.
 - The agent tokens sit in the dynamics model's agent slot (`DynamicsModel(agent_tokens=A)`): they

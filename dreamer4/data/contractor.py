@@ -80,9 +80,7 @@ _MAKE_MILESTONE = {"wood_pickaxe": "wood_pickaxe", "stone_pickaxe": "stone_picka
 _STATION_REACH = 30  # path cost up to which an existing table/furnace is reused, not rebuilt
 _PLAN_AGE = 40  # steps after which a cached path is recomputed
 _COOLDOWN = 20  # steps a goal without a path is skipped
-import os as _os
-_NIGHT_DUSK = float(_os.environ.get("CT_DUSK", 0.85))
-_NIGHT_DAWN = float(_os.environ.get("CT_DAWN", 0.8))
+_NIGHT = 0.5  # daylight below which the night routine applies (tuned: 0.35 … 0.85 tried)
 
 
 @dataclass
@@ -227,7 +225,7 @@ class Contractor:
         self._sig, self._still = None, 0
         self._cost_key, self._cost = None, None
         self._zone_t, self._zone, self._safe = -1, None, False
-        self._light, self._dusk, self._night = 1.0, False, False
+        self._night, self._dawn, self._light = False, False, 1.0
         self._health, self._hurt_t, self._food = 9, -100, 9
         self.goal = "start"  # name of the goal behind the last action (for inspection)
         self.replans = 0
@@ -264,13 +262,14 @@ class Contractor:
 
     def _bookkeeping(self, s: _Snap) -> None:
         light = s.world.daylight
-        self._dusk = light < self._light  # the light is falling: evening or night
+        # Zombies spawn in grassy chunks whenever the light is below ~0.83, up to three per
+        # chunk below 0.17, and every fresh zombie lands a hit before it can be killed. So
+        # the darkest part of Crafter's 300-step day (light < 0.5, ~40%) is spent away from
+        # grassy chunks, or sealed in; drink and food are topped up before and after. (A
+        # longer night, from light 0.85, starved the contractor; a shorter one fed zombies.)
+        self._night = light < _NIGHT
+        self._dawn = light < 0.8 and light > self._light  # zombies linger until ~0.83
         self._light = light
-        # Zombies spawn in grassy chunks whenever the light is below ~0.83 (most below 0.5),
-        # and every fresh zombie lands a hit before it can be killed. So the dusk-to-dawn part
-        # of Crafter's 300-step day (light < 0.85 falling, < 0.8 rising; ~60%) is spent
-        # sealed in, sleeping while energy is short; drink and food are topped up before.
-        self._night = light < (_NIGHT_DUSK if self._dusk else _NIGHT_DAWN)
         if s.inv["health"] < self._health:
             self._hurt_t = self._t
         self._health = s.inv["health"]
@@ -419,8 +418,9 @@ class Contractor:
             self._need = None  # full, or just ate a cow / plant
         self._food = inv["food"]
         if self._need == "rest" and not s.sleeping and inv["health"] >= (7 if night else 6) \
-                and inv["energy"] >= (9 if night else 3):
-            self._need = None
+                and inv["energy"] >= (9 if night else 3) and not (
+                    self._dawn and min(inv["drink"], inv["food"]) > 3 and self._enclosed(s)):
+            self._need = None  # (at dawn, stay sealed in a little longer unless thirsty)
         # Critical thirst/hunger interrupt anything; otherwise start a need when it is due,
         # topping up before and after the night and when passing by. Thirst or hunger at 0
         # costs 1 health per 15 steps and a zombie 2 per contact, so at night even critical

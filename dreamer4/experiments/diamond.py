@@ -617,6 +617,10 @@ def run(profile: str = "small", spec_path: str | Path = SPEC, overrides: Sequenc
     out = Path(out) if out is not None else Path("results") / "diamond" / profile
     d = base.diamond
     seeds = [d.seed + i for i in range(d.episodes)]
+    if base.train.threads is not None:  # acting too, not only the training stages
+        import torch
+
+        torch.set_num_threads(base.train.threads)
     for r in spec.rows:
         if cfgs[r.id].diamond != d or cfgs[r.id].env != base.env:
             raise ConfigError(f"row {r.id!r} overrides diamond.* or env.*: every row must play the same episodes")

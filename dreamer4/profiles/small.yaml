@@ -16,7 +16,8 @@ dynamics:
   registers: 4
   transformer: {width: 128, depth: 4, heads: 4, kv_heads: 1, temporal_every: 4, temporal_mode: time, context: 16}
 sampling: {steps: 4, eval_rollouts: 4, eval_context: 4, eval_frames: 12}
-# agent (docs/agent.md): 2-core CPU; diamond episodes of 1000 steps (stock Crafter's are 10000).
+# agent (docs/agent.md): 2-core CPU. Acting costs ~40 ms per env frame (the tokenizer encoder
+# dominates), so the evaluation is 16 episodes × 500 steps per row (stock Crafter's episodes: 10000).
 agent: {head_hidden: 256}
 imagine: {context: 4, horizon: 16, batch_size: 16}
-diamond: {episodes: 32, steps: 1000, envs: 32}
+diamond: {episodes: 16, steps: 500, envs: 16}
