@@ -428,7 +428,9 @@ class Contractor:
         critical = 1 if night else 2
         if inv["health"] <= 2:
             self._safe = False
-        if inv["drink"] <= critical:
+        if self._need in ("drink", "food") and inv[self._need] <= 3:
+            pass  # serving one critical need: do not run off towards the other half-way
+        elif inv["drink"] <= critical:
             self._need = "drink"
         elif inv["food"] <= critical:
             self._need = "food"
