@@ -70,12 +70,22 @@ def check_lengths(cfg: Config) -> None:
 # --------------------------------------------------------------------------- step and eval
 
 
+def _action_to(action, device):
+    """An action value (tensor, or dict per component: `dreamer4.actions`) on `device`."""
+    return {k: v.to(device) for k, v in action.items()} if isinstance(action, dict) else action.to(device)
+
+
+def _action_slice(action, sl: slice):
+    """Frames `sl` (dim 1) of an action value."""
+    return {k: v[:, sl] for k, v in action.items()} if isinstance(action, dict) else action[:, sl]
+
+
 def make_step_fn(model: DynamicsModel, cfg: Config, norm: RunningRMS, device: torch.device):
     S = model.tokens_per_frame
 
     def step_fn(batch: dict) -> dict:
         z1 = batch["z"].to(device, non_blocking=True).float()
-        action = batch["action"].to(device)
+        action = _action_to(batch["action"], device)
         mask = batch["action_mask"].to(device)
         single = batch["single_image"].to(device)
 
@@ -95,7 +105,7 @@ def make_step_fn(model: DynamicsModel, cfg: Config, norm: RunningRMS, device: to
 def evaluate(model: DynamicsModel, cfg: Config, holdout: dict, device: torch.device) -> dict:
     """Holdout objective and action-conditioned rollouts (see the module docstring)."""
     z = holdout["z"].to(device).float()
-    action, mask = holdout["action"].to(device), holdout["action_mask"].to(device)
+    action, mask = _action_to(holdout["action"], device), holdout["action_mask"].to(device)
     g = torch.Generator(device=device).manual_seed(cfg.seed + 1)
     f = lambda zz, tau, d: model(zz, tau, d, action, mask).pred.float()  # noqa: E731
     out = dynamics_loss(f, z, cfg.objective, generator=g)
@@ -104,9 +114,9 @@ def evaluate(model: DynamicsModel, cfg: Config, holdout: dict, device: torch.dev
     Tc = sc.eval_context
     sampler = InteractiveSampler(model, cfg.objective, sc)
     gen = sampler.generate(sc.eval_frames, context=z[:, :Tc] if Tc else None,
-                           context_action=action[:, :Tc] if Tc else None,
+                           context_action=_action_slice(action, slice(None, Tc)) if Tc else None,
                            context_mask=mask[:, :Tc] if Tc else None,
-                           actions=action[:, Tc:Tc + sc.eval_frames], generator=g)
+                           actions=_action_slice(action, slice(Tc, Tc + sc.eval_frames)), generator=g)
     err = (gen["z"] - z[:, Tc:Tc + sc.eval_frames]).pow(2).mean(dim=(0, 2, 3))  # per generated frame
     result.update(rollout_mse=float(err.mean()), rollout_mse_first=float(err[0]), rollout_mse_last=float(err[-1]))
     return result
@@ -210,7 +220,9 @@ def holdout_windows(loader, n: int, T: int) -> dict:
     ep = np.searchsorted(w.cum, ranks, side="right") - 1
     idx = (loader.ep_start[ep] + (ranks - w.cum[ep]))[:, None] + np.arange(T)
     mask = loader.action_mask_frames[idx]
-    return {"z": torch.from_numpy(loader.image[idx]), "action": torch.from_numpy(np.where(mask, loader.action[idx], 0)),
+    from dreamer4.data.loader import to_torch
+
+    return {"z": torch.from_numpy(loader.image[idx]), "action": to_torch(loader.action_value(idx, mask)),
             "action_mask": torch.from_numpy(mask), "single_image": torch.zeros(len(idx), dtype=torch.bool)}
 
 
@@ -226,6 +238,9 @@ def train_dynamics(cfg: Config, run_dir: str | Path | None = None, latents_dir: 
     check_lengths(cfg)
     shape = (cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim)
     train = latent_loader(data_dir, latents_dir, cfg.loader, "train", shape)
+    if train.action_space.name != cfg.dynamics.action_space:
+        raise ConfigError(f"dynamics.action_space={cfg.dynamics.action_space} but the dataset {str(data_dir)!r} "
+                          f"holds {train.action_space.name} actions")
     sc = cfg.sampling
     hold_cfg = dataclasses.replace(cfg.loader, seq_len=sc.eval_context + sc.eval_frames, long_every=0,
                                    length_schedule="alternating", single_image_frac=0.0, relevant_frac=0.0)
