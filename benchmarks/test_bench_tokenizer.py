@@ -2,7 +2,8 @@
 and training throughput (tokens/s, achieved FLOP/s) against this machine's measured matmul peak.
 
 Run: `make bench` (or `.venv/bin/python -m pytest -q benchmarks/test_bench_tokenizer.py --benchmark-only`).
-Profile: `DREAMER4_BENCH_PROFILE` (default `small`). Threads: `DREAMER4_BENCH_THREADS` (default 2).
+Profile: `DREAMER4_BENCH_PROFILE` (default `small`). Threads: `DREAMER4_BENCH_THREADS` (default 1: on a shared 2-core machine one thread is faster and
+steadier than two, whose OpenMP barriers stall whenever a core is taken).
 
 - `batched`: encode+decode of (16 clips × seq_len frames) in one pass, fp32 and bf16 autocast.
 - `streaming`: batch 1, frame after frame with the KV caches (`encode_step` + `decode_step`) in
@@ -30,7 +31,7 @@ from dreamer4.tokenizer import Tokenizer
 from dreamer4.train.loop import RunningRMS, autocast, make_optimizer, weighted_sum
 
 PROFILE = os.environ.get("DREAMER4_BENCH_PROFILE", "small")
-THREADS = int(os.environ.get("DREAMER4_BENCH_THREADS", "2"))
+THREADS = int(os.environ.get("DREAMER4_BENCH_THREADS", "1"))
 CPU = torch.device("cpu")
 
 

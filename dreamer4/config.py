@@ -145,8 +145,10 @@ class TokenizerConfig:
     lpips_weight: float = 0.2  # eq:tok; 0 = MSE only (LPIPS is then not computed at all)
     lpips_backbone: Literal["auto", "pretrained", "random"] = "auto"  # auto: pretrained iff cached
     loss_rms_rate: float = 0.01  # EMA rate of each loss term's running RMS (≈ 1/rate steps)
-    # Training batches: (batch_size, seq_len) clips from the train split. The tokenizer draws its
-    # own (short) clips; `loader.*` shapes the dynamics' batches.
+    # Training. `lr`: the tokenizer run's peak learning rate (the rest of `optim.*` is shared with
+    # the other trainers); None = optim.lr. Batches: (batch_size, seq_len) clips from the train
+    # split — the tokenizer draws its own short clips; `loader.*` shapes the dynamics' batches.
+    lr: float | None = None
     batch_size: int = 16
     seq_len: int = 4
     eval_clips: int = 32  # fixed holdout clips of seq_len frames for the periodic PSNR/SSIM
@@ -558,9 +560,7 @@ def validate(cfg: Config) -> None:
     """Cross-field checks that a single type cannot express."""
     for name in ("encoder", "decoder"):
         _validate_transformer(getattr(cfg.tokenizer, name), f"tokenizer.{name}")
-    if cfg.tokenizer.image_size % cfg.tokenizer.patch:
-        raise ConfigError(
-            f"tokenizer.patch={cfg.tokenizer.patch} must divide tokenizer.image_size={cfg.tokenizer.image_size}")
+    # tokenizer.patch vs the (padded) frame is checked by TokenizerConfig.__post_init__.
     if cfg.collect.length > cfg.env.length:
         raise ConfigError(f"collect.length={cfg.collect.length} exceeds env.length={cfg.env.length}")
     for key in ("single_image_frac", "relevant_frac", "action_label_frac"):

@@ -5,35 +5,44 @@ env's internal state (`env.world`: material grid and objects; `env.player`: posi
 inventory), which learned agents never see; they only get the recorded pixels and actions.
 
 Policy, in priority order every step:
-  1. fight: a zombie or skeleton in a 4-neighbour cell is faced and hit;
-  2. survival needs with hysteresis: drink (to 9), eat a cow or ripe plant, sleep when energy is
-     low, at night, or to heal. Sleep happens in a sealed two-cell pocket (see `_pocket_goal`);
+  1. fight a zombie or skeleton in a 4-neighbour cell; step out of an incoming arrow's line;
+  2. survival needs with hysteresis: drink (to 9), eat a cow or ripe plant, rest (sleep while
+     energy is short) sealed in a pocket when energy is low, when wounded, and at night;
   3. the milestone ladder wood → table → wood pickaxe → stone → stone pickaxe → coal → iron →
      furnace → iron pickaxe → diamond, cut at `cfg.max_milestone`; resources are gathered in
-     batches sized by what the rest of the ladder needs; swords are made when at a table anyway;
-  4. free play (wandering) once the ladder is done.
+     batches sized by what the rest of the ladder needs; tables/furnaces within reach are
+     reused, else new ones are placed; swords are made whenever a table is at hand anyway;
+  4. free play once the ladder is done: more diamonds, then wandering.
 Imperfection: with probability `cfg.noise` the action is replaced by a uniform random one, and
 with probability `cfg.explore_prob` per step an exploratory segment (momentum random walk with
-idling, up to `cfg.explore_steps` steps) starts; urgent danger cuts a segment short.
+idling, up to `cfg.explore_steps` steps) starts; danger or nightfall cuts a segment short.
 
 Notable choices:
 - Paths: Dijkstra over cells (4-neighbour), entry cost 1 on grass/sand/path, 2 through a tree or
   a minable cell (do + move; tunnelling needs the tool), 3 across water with a stone in hand
-  (place stone + mine it + move), never lava; +4 next to lava, + penalties near creatures.
-  A path is cached and followed until it breaks, its goal changes or it is 40 steps old; a goal
-  that found no path is skipped for a while, so planning stays a small share of a step.
+  (place stone + mine it + move), never lava; +4 next to lava, + penalties near creatures and
+  along a skeleton's rows/columns. A path is cached and followed until it breaks, its goal
+  changes or it is 40 steps old; a goal without a path is skipped for 20 steps. So planning
+  stays a small share of a step (~15% of the time; `contractor_eval` reports it).
+- Night (light < 0.5, ~40% of Crafter's 300-step day): zombies spawn only in chunks with ≥ 50
+  grass cells, more the darker it is, and a fresh zombie always lands its 2-point hit before it
+  can be killed. So at night every goal (even a critical drink, unless dying) plans with the
+  cells within 4 steps of such chunks closed; with nothing left to do there the contractor
+  rests sealed in, leaving at dawn only once the light is ≥ 0.8 or it is thirsty/hungry.
+  Drink and food are topped up in the ~80 steps before and ~30 after the night.
 - Facing: `do`/`place_*` act on the facing cell, and a move into a blocked cell only turns. So
   a blocked target is faced by moving into it; a free cell can only be faced by walking into
   the cell in front of it (placement uses a small (cell, facing) search for that).
 - Sealing: a lone cell can never be sealed (the cell you came from is always behind you), so
-  the shelter is a straight dead end Z→X→Y: walk X, Y, step back to X (now facing Z), put a
-  stone on Z. Zombies hit only from 4-neighbours and cannot reach X or Y.
+  the shelter is a straight dead end Z→X→Y, dug into stone if need be: walk X, Y, step back to
+  X (now facing Z), put a stone on Z. Its walls must stop arrows too, so water and lava (which
+  arrows cross) do not count as walls. Zombies hit only from 4-neighbours.
 - Safety filters, applied to planned, noisy and exploratory actions alike: never a move onto
   lava (walkable for the player, instant death); never an action that would fire a milestone
   above `max_milestone`. Noise never picks `sleep` (a human does not doze off by accident, and
   a sleeping player in the open takes 7 damage per zombie hit).
-- Determinism: one `RandomState(seed)`, four draws per step; world scans iterate arrays in
-  index order; so (contractor seed, env seed) fixes the action stream.
+- Determinism: one `RandomState(seed)`, four draws per step (plus one per free-play target);
+  world scans iterate arrays in index order; so (contractor seed, env seed) fixes the actions.
 """
 
 from __future__ import annotations
@@ -105,9 +114,9 @@ class _Snap:
         self.sleeping = player.sleeping
         x0, x1 = max(self.x - reach, 0), min(self.x + reach + 1, self.W)
         y0, y1 = max(self.y - reach, 0), min(self.y + reach + 1, self.H)
-        ids = world._obj_map[x0:x1, y0:y1]
-        self.near = [world._objects[i] for i in ids[ids > 0].tolist()]
-        self.near = [o for o in self.near if o is not player]
+        ids = world._obj_map[x0:x1, y0:y1]  # creatures within `reach`, in index order
+        self.near = [o for o in (world._objects[i] for i in ids[ids > 0].tolist())
+                     if o is not player]
 
     def inside(self, x: int, y: int) -> bool:
         return 0 <= x < self.W and 0 <= y < self.H
@@ -262,11 +271,8 @@ class Contractor:
 
     def _bookkeeping(self, s: _Snap) -> None:
         light = s.world.daylight
-        # Zombies spawn in grassy chunks whenever the light is below ~0.83, up to three per
-        # chunk below 0.17, and every fresh zombie lands a hit before it can be killed. So
-        # the darkest part of Crafter's 300-step day (light < 0.5, ~40%) is spent away from
-        # grassy chunks, or sealed in; drink and food are topped up before and after. (A
-        # longer night, from light 0.85, starved the contractor; a shorter one fed zombies.)
+        # The night routine (module docstring). A longer night, from light 0.85, starved the
+        # contractor in its pocket; a shorter one (0.35) fed it to zombies.
         self._night = light < _NIGHT
         self._dawn = light < 0.8 and light > self._light  # zombies linger until ~0.83
         self._light = light
@@ -280,7 +286,7 @@ class Contractor:
         sig = (s.u, s.facing, tuple(s.inv.values()))
         self._still = self._still + 1 if sig == self._sig else 0
         self._sig = sig
-        if self._still >= 25 and not s.sleeping and self._need != "sleep":
+        if self._still >= 25 and not s.sleeping and self._need != "rest":
             self._still = 0  # stuck: drop the plan and wander off for a bit
             if self._plan is not None:
                 self._cooldown[self._plan.key] = self._t + _COOLDOWN
@@ -306,7 +312,7 @@ class Contractor:
         try:
             steps = [("survive", self._survive), ("progress", self._progress)]
             steps.append(("survive:rest", self._rest) if self._night else
-                         ("wander", self._wander_goal))
+                         ("wander", self._wander_goal))  # (wandering keeps out of the zone)
             for name, fn in steps:
                 a = fn(s)
                 if a is not None and a != _HERE:
@@ -608,6 +614,9 @@ class Contractor:
         return None
 
     def _pursue(self, s: _Snap, m: str):
+        if m == "stone" and s.inv["wood"] < self._batch(s, "wood", 0) and self._close(
+                s, "tree", 5):
+            return self._obtain(s, "wood", 0)  # top up the wood before leaving the trees
         if m in ("wood", "stone", "coal", "iron", "diamond"):
             return self._obtain(s, m, 1)
         if m == "place_table":
@@ -636,9 +645,16 @@ class Contractor:
     def _batch(self, s: _Snap, item: str, need: int) -> int:
         """How many of `item` to gather in one go: enough for the rest of the ladder."""
         total = sum(self._uses(c, item) for c in self._remaining_crafts(s))
-        if item == "wood":
+        if item == "wood" and not self._achieved(s, "place_table"):
+            # First table, wood pickaxe and sword as soon as possible (a zombie needs 5 bare-
+            # handed hits, 3 with a wood sword); the rest is topped up before leaving trees.
+            total = sum(self._uses(c, "wood") for c in ("table", "wood_pickaxe", "wood_sword"))
+            total += 1
+        elif item == "wood":
             total += 2 * self._uses("table", "wood")  # this table and one more later
-        if item == "stone":
+        if item == "stone" and "stone_pickaxe" in self.allowed and s.inv["stone_pickaxe"] == 0:
+            pass  # just the stone pickaxe and sword first: it mines iron and fights better
+        elif item == "stone":
             if "place_furnace" in self.allowed and not self._achieved(s, "place_furnace"):
                 total += self._uses("furnace", "stone")
             total += 2  # shelters, water crossings
@@ -674,8 +690,8 @@ class Contractor:
         """Swords: cheap, made only when a table is at hand and the ladder can spare it."""
         if s.inv["wood"] == 0 or not self._at(s, ("table",)):
             return None
-        spare = s.inv["wood"] - sum(self._uses(c, "wood") for c in self._remaining_crafts(s)
-                                    if "pickaxe" in c)
+        pickaxes = [c for c in self._remaining_crafts(s) if "pickaxe" in c]
+        spare = s.inv["wood"] - (self._uses(pickaxes[0], "wood") if pickaxes else 0)
         if s.inv["wood_sword"] == 0 and s.inv["wood_pickaxe"] > 0 and spare >= 1:
             self.goal = "progress:wood_sword"
             return _A["make_wood_sword"]
@@ -924,7 +940,9 @@ class Contractor:
     # ----------------------------------------------------------------- free play
 
     def _wander_goal(self, s: _Snap):
-        """Walk to random reachable cells nearby, idling a little on arrival."""
+        """Walk to random reachable cells nearby, idling a little on arrival; keeps out of
+        the zombie zone (nothing calls for going there)."""
+        self._safe = True
         if self._wander is None or self._wander[1] < self._t:
             r = self._rng.randint(0, 10**9)
             dx, dy = (r % 25) - 12, (r // 25 % 25) - 12

@@ -40,15 +40,25 @@ PAPER_ITEM = {m: next((p.name for p in tasks.MILESTONES if p.achievement == a), 
               for m, a in ACHIEVEMENT.items()}
 
 
-def damage_source(env, lost: int) -> str:
-    """Best guess at what took `lost` health from the player in the step just taken."""
+def near_zombies(env) -> list:
+    """Zombies that could hit the player in the coming step (kept by the caller, because one
+    killed in that step is removed from the world but still strikes)."""
     from crafter import objects
 
+    (x, y), world = env.player.pos, env.world
+    ids = world._obj_map[max(x - 3, 0): x + 4, max(y - 3, 0): y + 4]
+    return [world._objects[i] for i in ids[ids > 0].tolist()
+            if isinstance(world._objects[i], objects.Zombie)]
+
+
+def damage_source(env, lost: int, zombies: list | None = None) -> str:
+    """Best guess at what took `lost` health from the player in the step just taken;
+    `zombies` = `near_zombies(env)` from before the step."""
     player, world = env.player, env.world
     if world[player.pos][0] == "lava":
         return "lava"
-    for o in world.objects:
-        if isinstance(o, objects.Zombie) and o.cooldown == 5 and player.distance(o) <= 1:
+    for o in zombies if zombies is not None else near_zombies(env):
+        if o.cooldown == 5 and player.distance(o) <= 1:
             return "zombie"
     if lost == 1:
         for need in ("drink", "food", "energy"):
@@ -69,6 +79,7 @@ def run_episode(env_kwargs: dict, contractor_cfg, seed: int, steps: int) -> dict
     death = None
     t = 0
     for t in range(1, steps + 1):
+        zombies = near_zombies(env)
         t0 = time.perf_counter()
         action = agent.act(env)
         t1 = time.perf_counter()
@@ -79,7 +90,7 @@ def run_episode(env_kwargs: dict, contractor_cfg, seed: int, steps: int) -> dict
             first.setdefault(event, t)
         now = info["inventory"]["health"]
         if now < health:
-            source = damage_source(env, health - now)
+            source = damage_source(env, health - now, zombies)
             damage[source] = damage.get(source, 0) + (health - now)
             if now <= 0:
                 death = source

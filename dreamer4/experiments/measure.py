@@ -20,9 +20,12 @@ row's budget), then per evaluation point (the row itself, or each `row.sweep` po
   16-frame chunks, FVD against the holdout statistics, with N, the extractor id and a bootstrap spread.
 
 Choices (why):
-- The tokenizer trains with the *profile's* `train`/`optim`/`loader` sections (what `dreamer4 train
-  tokenizer --profile P` uses), not the row's: the spec's per-row budget is the dynamics rows', and
-  rows differ in `loader.*`, which must not retrain the tokenizer.
+- The tokenizer's run config holds only what it reads (`tokenizer_config`): data, tokenizer, optimizer,
+  loop settings, with the *profile's* `train.steps` / `train.time_budget_s` (the spec's per-row
+  budget is the dynamics rows'). So neither a row's design nor an unrelated profile section retrains it.
+- The speed numbers (`train_step_s`, `fps`) come with spreads (IQR/1.35 of the timed steps, the std of
+  the FPS repeats) that the claims use; they are measured in the row's own moment, so on a shared
+  machine compare them with care (docs/cascade.md "Measurement").
 - The BC policy is written here rather than taken from `dreamer4.agent`: the agent's BC
   (`agent.world_model=false`) is a task-conditioned transformer that acts from pixels, so it would
   re-encode every decoded frame and need a task; this one reads the generated latent directly.
@@ -51,7 +54,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dreamer4.config import Config, config_hash, load_config
+from dreamer4.config import Config, LoaderConfig, config_hash, load_config
 from dreamer4.io import atomic_write_bytes
 from dreamer4.metrics.fvd import CLIP_LEN
 
@@ -144,15 +147,16 @@ class TokenizerArtifacts:
 
 
 def tokenizer_config(cfg: Config) -> Config:
-    """The tokenizer run's config: the profile's, with the data, tokenizer, seed, folders, optimizer and
-    loop settings (precision, threads, …) of `cfg`, but the profile's own `train.steps` and
-    `train.time_budget_s` (the spec's budget is the rows'), and the profile's `loader` (rows change it;
-    the tokenizer draws its own clips anyway). See the module docstring."""
-    base = load_config(cfg.profile)
-    train = dataclasses.replace(cfg.train, steps=base.train.steps, time_budget_s=base.train.time_budget_s)
-    return dataclasses.replace(base, seed=cfg.seed, data_dir=cfg.data_dir, runs_dir=cfg.runs_dir, env=cfg.env,
-                               contractor=cfg.contractor, collect=cfg.collect, tokenizer=cfg.tokenizer,
-                               optim=cfg.optim, train=train)
+    """The tokenizer run's config: only what the tokenizer reads, so that nothing else (a row's design,
+    another profile section) retrains it. From `cfg`: seed, folders, the data sections, `tokenizer`,
+    `optim`, the loader's seed and the loop settings (precision, threads, …), except `train.steps` and
+    `train.time_budget_s`, which are the profile's own (the spec's budget is the dynamics rows').
+    Every other section keeps its defaults. See the module docstring."""
+    profile = load_config(cfg.profile)
+    train = dataclasses.replace(cfg.train, steps=profile.train.steps, time_budget_s=profile.train.time_budget_s)
+    return Config(profile=cfg.profile, seed=cfg.seed, data_dir=cfg.data_dir, runs_dir=cfg.runs_dir, env=cfg.env,
+                  contractor=cfg.contractor, collect=cfg.collect, loader=LoaderConfig(seed=cfg.loader.seed),
+                  tokenizer=cfg.tokenizer, optim=cfg.optim, train=train)
 
 
 def _current(results: Path, cfg_hash: str) -> dict | None:
@@ -168,6 +172,7 @@ def tokenizer_stage(cfg: Config, shared: dict, work_dir: Path) -> TokenizerArtif
     from dreamer4.train.loop import resolve_device
     from dreamer4.train.tokenizer import train_tokenizer
 
+    _set_threads(cfg)
     tcfg = tokenizer_config(cfg)
     h = config_hash(tcfg)
     run_dir, latents = Path(work_dir) / f"tokenizer-{h}", Path(work_dir) / f"latents-{h}"
@@ -270,6 +275,7 @@ def bc_policy_stage(cfg: Config, shared: dict, work_dir: Path) -> BCPolicy:
     from dreamer4.actions import get_action_space
     from dreamer4.data.episodes import Dataset
 
+    _set_threads(cfg)
     space = get_action_space(cfg.dynamics.action_space)
     if len(space.components) != 1 or space.components[0].kind != "categorical":
         raise NotImplementedError(f"the cascade's BC policy acts in one categorical action component; "
@@ -338,6 +344,7 @@ def fvd_reference_stage(cfg: Config, shared: dict, work_dir: Path) -> FVDReferen
     from dreamer4.data.episodes import Dataset
     from dreamer4.metrics.fvd import I3DFeatures, holdout_stats
 
+    _set_threads(cfg)
     prot = protocol(cfg)
     ds = Dataset.open(shared["dataset"].root)
     chosen, available = holdout_chunks(ds, prot.fvd_ref_clips)
@@ -519,7 +526,7 @@ def measure(row: ResolvedRow, shared: dict, out_dir: Path) -> dict:
         "protocol": {"version": PROTOCOL_VERSION, **dataclasses.asdict(prot)},
         "train": {"steps": record.get("steps"), "train_time_s": record.get("train_time_s"),
                   "stopped_by": record.get("stopped_by"), "params": record.get("params"),
-                  "wall_s": train_s, "train_step_s_logged": record.get("train_step_s"),
+                  "wall_s": train_s,
                   **{k: final.get(k) for k in ("holdout_loss", "rollout_mse") if k in final}},
         "tokenizer": tok.summary,
         "bc_policy": {"holdout_accuracy": shared["bc_policy"].info["holdout"]["accuracy"],

@@ -105,6 +105,8 @@ def fit_tokenizer(cfg: Config, run_dir: str | Path, batches: BatchStream, holdou
                   device: torch.device | None = None) -> dict:
     """Train per `cfg` on `batches` (dicts with `image` (B, T, H, W, 3) uint8), evaluating on the
     uint8 `holdout` clips; resumes from `run_dir`. Returns the results record (also written)."""
+    if cfg.tokenizer.lr is not None:  # the tokenizer's own peak learning rate
+        cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, lr=cfg.tokenizer.lr))
     device = device or resolve_device(cfg.train.device)
     if cfg.train.threads is not None:
         torch.set_num_threads(cfg.train.threads)
