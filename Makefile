@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 PROFILE ?= small
 STAMP   := .venv/.installed
 
-.PHONY: install test bench table-ablations table-diamond clean-venv
+.PHONY: install test bench table-ablations table-actgen table-diamond clean-venv
 
 install: $(STAMP)
 
@@ -25,6 +25,11 @@ bench: install
 table-ablations: install
 	$(PY) -m dreamer4 cascade run --profile $(PROFILE)
 	$(PY) -m dreamer4 cascade table --profile $(PROFILE)
+
+# Action generalization (fig:actgen).
+table-actgen: install
+	$(PY) -m dreamer4 actgen run --profile $(PROFILE)
+	$(PY) -m dreamer4 actgen table --profile $(PROFILE)
 
 # The offline diamond challenge (tab:rl_success, tab:rl_timing).
 table-diamond: install

@@ -227,6 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default=None)
     d.set_defaults(func=_cmd_diamond_eval)
 
+    from dreamer4.experiments.actgen import add_parser as add_actgen_parser
+
+    add_actgen_parser(sub)  # `dreamer4 actgen run|table|show`
+
     enc = sub.add_parser("encode", help="cache a dataset's tokenizer latents")
     _add_common(enc)
     enc.add_argument("--run-dir", default=None, help="tokenizer run folder")

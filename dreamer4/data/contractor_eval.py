@@ -8,8 +8,9 @@ writes, atomically:
 
   <out>/contractor.json  per-milestone success rate and steps-to-milestone (mean/median over the
                          episodes that reached it), episode lengths, deaths and their causes,
-                         all health losses by source, act()/step() timing, per-episode records,
-                         and the run record (config, hash, provenance)
+                         all health losses by source, how many worlds hold no diamond at all
+                         (and the diamond rate in the others), act()/step() timing, per-episode
+                         records, and the run record (config, hash, provenance)
   <out>/contractor.md    the same as a Markdown table, the exact command and the time taken
 
 Damage attribution (per step, from the world state after it): a zombie whose attack cooldown
@@ -71,6 +72,7 @@ def run_episode(env_kwargs: dict, contractor_cfg, seed: int, steps: int) -> dict
     """Play one episode; return milestone steps, length, death cause and timing."""
     env = CrafterEnv(seed, **env_kwargs)
     env.reset()
+    diamonds = int(env.world.count("diamond"))  # some worlds have none at all
     agent = Contractor(contractor_cfg, seed)
     first: dict[str, int] = {}
     damage: dict[str, int] = {}
@@ -99,6 +101,7 @@ def run_episode(env_kwargs: dict, contractor_cfg, seed: int, steps: int) -> dict
             break
     return {
         "seed": seed,
+        "diamonds_in_world": diamonds,
         "length": t,
         "died": death is not None,
         "death_cause": death,
@@ -137,6 +140,7 @@ def summarize(records: list[dict], steps: int) -> dict:
             causes[r["death_cause"]] = causes.get(r["death_cause"], 0) + 1
         for k, v in r["damage"].items():
             damage[k] = damage.get(k, 0) + v
+    present = [r for r in records if r["diamonds_in_world"] > 0]
     total = sum(lengths)
     act_s = sum(r["act_s"] for r in records)
     env_s = sum(r["env_s"] for r in records)
@@ -147,6 +151,10 @@ def summarize(records: list[dict], steps: int) -> dict:
         "episode_length": {"mean": statistics.fmean(lengths), "median": statistics.median(lengths),
                            "min": min(lengths), "max": max(lengths)},
         "deaths": {"rate": sum(r["died"] for r in records) / n, "causes": causes},
+        "worlds_without_diamond": n - len(present),
+        "diamond_success_where_present": (
+            sum(r["milestones"]["diamond"] is not None for r in present) / len(present)
+            if present else None),
         "damage_by_source": damage,
         "speed": {
             "steps": total,
@@ -185,6 +193,9 @@ def markdown(summary: dict, cfg: Config, command: str, seconds: float) -> str:
         f"- episode length: mean {el['mean']:.0f}, median {el['median']:.0f}, "
         f"min {el['min']}, max {el['max']}",
         f"- deaths: {100 * d['rate']:.1f}% of episodes; causes: {causes}",
+        f"- worlds without any diamond: {s['worlds_without_diamond']} of {s['episodes']}"
+        + (f"; diamond success in the others: {100 * s['diamond_success_where_present']:.1f}%"
+           if s["diamond_success_where_present"] is not None else ""),
         f"- health lost by source (all episodes): {dmg}",
         f"- speed (one worker process): env alone {sp['env_steps_per_s']:.0f} steps/s, "
         f"env + planner {sp['steps_per_s']:.0f} steps/s (act {sp['act_ms']:.3f} ms, "

@@ -113,8 +113,10 @@ def fit_tokenizer(cfg: Config, run_dir: str | Path, batches: BatchStream, holdou
     tc = cfg.tokenizer
     torch.manual_seed(cfg.seed)
     tok = Tokenizer(tc).to(device)
-    perceptual = LPIPS(tc.lpips_backbone).to(device) if tc.lpips_weight > 0 else None
-    scales = {"mse": 1.0, **({"lpips": tc.lpips_weight} if perceptual is not None else {})}
+    # LPIPS is always built (holdout LPIPS is reported); it enters the loss only if lpips_weight > 0.
+    perceptual = LPIPS(tc.lpips_backbone).to(device)
+    loss_lpips = perceptual if tc.lpips_weight > 0 else None
+    scales = {"mse": 1.0, **({"lpips": tc.lpips_weight} if loss_lpips is not None else {})}
     norm = RunningRMS(tuple(scales), rate=tc.loss_rms_rate).to(device)
     se, sd = tok.tokens_per_frame
     run = RunDir(run_dir)
@@ -123,7 +125,7 @@ def fit_tokenizer(cfg: Config, run_dir: str | Path, batches: BatchStream, holdou
 
     def step_fn(batch: dict) -> dict:
         frames = batch["image"].to(device, non_blocking=True)
-        terms = loss_fn(frames, perceptual, mask=True)
+        terms = loss_fn(frames, loss_lpips, mask=True)
         loss = weighted_sum(norm(terms), scales)
         B, T = frames.shape[:2]
         return {"loss": loss, **{k: v.detach() for k, v in terms.items()},
@@ -136,7 +138,7 @@ def fit_tokenizer(cfg: Config, run_dir: str | Path, batches: BatchStream, holdou
     summary = train_loop(cfg, run, tok, step_fn, batches, run_eval, extra_modules={"loss_norm": norm},
                          device=device, desc="tokenizer")
     evals = read_metrics(run.metrics_path, "eval")
-    record = run_record(cfg, lpips_backbone=perceptual.backbone if perceptual is not None else None)
+    record = run_record(cfg, lpips_backbone=perceptual.backbone)
     record.update({
         "kind": "tokenizer",
         "params": tok.num_params(),
