@@ -47,7 +47,10 @@ base:
 # wall time, as the paper's 48 hours per row.
 profiles:
   small:
-    train.time_budget_s: 240  # 13 rows × 4 min ≈ 52 min of training (DESIGN §2: cascade ≤ 90 min)
+    # Per-row training wall time. Estimate on a quiet 2-core machine (docs/cascade.md "Measurement"):
+    # shared stages ≈ 36 min (data 3, tokenizer 20 = the profile's own budget, encode ≈ 10, BC + FVD
+    # reference ≈ 3), then 13 rows × (120 s + ≈ 90 s of timing, FPS and FVD) ≈ 46 min: ≈ 83 min in all.
+    train.time_budget_s: 120
 
 rows:
   - id: df

@@ -299,3 +299,21 @@ def test_paper_profile_on_meta():
     n = t.num_params()
     assert 380e6 <= n <= 420e6, f"paper tokenizer has ≈400M parameters, got {n / 1e6:.1f}M"
     assert next(t.parameters()).device.type == "meta"
+
+
+@torch.no_grad()
+def test_latents_on_the_patch_grid():
+    """latent_positions='patch_grid': latent i sits at patch i's RoPE position; rules unchanged."""
+    torch.manual_seed(0)
+    t = Tokenizer(smoke_cfg(patch=16, num_latents=16, latent_positions="patch_grid")).eval()
+    pos = t.enc_layout.grid_positions()
+    P = t.enc_layout.slice("patches")
+    L = t.enc_layout.slice("latents")
+    assert torch.equal(pos[P], pos[L]) and torch.equal(t.dec_layout.grid_positions()[t.dec_layout.slice("readout")], pos[P])
+    x = t._encoder_tokens(frames(T=2).float() / 255, mask=False)
+    y = x.clone()
+    y[:, :, L] += 1.0
+    torch.testing.assert_close(t.encoder(y, t.enc_layout)[:, :, P], t.encoder(x, t.enc_layout)[:, :, P],
+                               rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="patch_grid"):
+        Tokenizer(smoke_cfg(num_latents=8, latent_positions="patch_grid"))
