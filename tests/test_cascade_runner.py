@@ -187,7 +187,11 @@ def test_cli_cascade_run_with_a_plugged_measure_then_table(tmp_path, capsys, mon
         assert (tmp_path / "results/ablations/smoke" / name).is_file()
 
 
-def test_cli_cascade_run_placeholder_exits_3(tmp_path, capsys):
+def test_cli_cascade_run_placeholder_exits_3(tmp_path, capsys, monkeypatch):
+    # A run refuses to start while any stage or the measure is still a placeholder.
+    from dreamer4.experiments import cascade
+
+    monkeypatch.setattr(cascade, "DEFAULT_MEASURE", cascade.placeholder_measure)
     with pytest.raises(SystemExit) as e:
         main(["cascade", "run", "--profile", "smoke", "--rows", "df", "--results", str(tmp_path)])
     assert e.value.code == 3
