@@ -38,7 +38,6 @@ Dimension letters: N windows, T = C + H frames per window, B windows per generat
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -50,7 +49,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 import yaml
 
-from dreamer4.config import REPO_ROOT, Config, ConfigError, _closest, config_hash
+from dreamer4.config import REPO_ROOT, Config, _closest, config_hash
 from dreamer4.data.episodes import DOMAINS
 from dreamer4.experiments.cascade import (
     Progress,
@@ -799,16 +798,10 @@ def add_parser(sub) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m dreamer4.experiments.actgen run|table --profile P` (until `dreamer4 actgen` is wired)."""
-    parser = argparse.ArgumentParser(prog="dreamer4")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["actgen", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        args.func(args)
-    except ConfigError as e:
-        print(f"dreamer4: config error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    """`python -m dreamer4.experiments.actgen run|table|show ...` = `dreamer4 actgen ...`."""
+    from dreamer4.cli import main as cli_main
+
+    return cli_main(["actgen", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
