@@ -38,6 +38,18 @@ def _cmd_config_show(args):
     print(dump_yaml(_config(args)), end="")
 
 
+def _cmd_eval_dynamics(args):
+    from dreamer4.experiments.rollouts import evaluate_dynamics
+
+    r = evaluate_dynamics(_config(args), args.tokenizer, args.dynamics, args.latents, args.data, args.out,
+                          windows=args.windows, context=args.context, horizon=args.horizon,
+                          long_windows=args.long_windows, long_frames=args.long_frames)
+    c, lr = r["continuation"], r["long_rollout"]
+    print(f"eval dynamics: model {c['model']['psnr']:.2f} dB vs copy-last-frame {c['copy_last_frame']['psnr']:.2f} dB "
+          f"(ceiling {c['tokenizer_ceiling']['psnr']:.2f}); {lr['frames']}-frame rollouts "
+          f"{'bounded' if lr['bounded'] else 'NOT bounded'}")
+
+
 def _cmd_data_collect(args):
     from dreamer4.data.collect import collect
 
@@ -237,6 +249,18 @@ def build_parser() -> argparse.ArgumentParser:
     enc.add_argument("--data", default=None)
     enc.add_argument("--out", default=None)
     enc.set_defaults(func=_cmd_encode)
+
+    ev = sub.add_parser("eval", help="evaluate trained models").add_subparsers(dest="sub", required=True)
+    e = ev.add_parser("dynamics", help="holdout continuations vs copy-last-frame, and long rollouts")
+    _add_common(e)
+    for flag in ("--tokenizer", "--dynamics", "--latents", "--data", "--out"):
+        e.add_argument(flag, default=None)
+    e.add_argument("--windows", type=int, default=32, help="continuation windows (default: %(default)s)")
+    e.add_argument("--context", type=int, default=8, help="context frames (default: %(default)s)")
+    e.add_argument("--horizon", type=int, default=16, help="continuation frames (default: %(default)s)")
+    e.add_argument("--long-windows", type=int, default=8, help="long-rollout windows (default: %(default)s)")
+    e.add_argument("--long-frames", type=int, default=128, help="long-rollout frames (default: %(default)s)")
+    e.set_defaults(func=_cmd_eval_dynamics)
 
     spec = sub.add_parser("spec", help="declarative experiment specs").add_subparsers(dest="sub", required=True)
     s = spec.add_parser("show", help="resolve a spec at a profile and print each row's diff to its parent")

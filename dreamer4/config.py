@@ -135,10 +135,12 @@ class TokenizerConfig:
     patch: int = 8
     num_latents: int = 32  # N_b
     bottleneck_dim: int = 16  # D_b
-    # Where latent tokens sit for the 2D RoPE: "none" = no grid position (all at (0, 0));
-    # "patch_grid" = latent i at patch i's (row, col) (needs num_latents == number of patches),
-    # a locality prior: each latent starts out reading, and each read-out reading, its neighbourhood.
-    latent_positions: Literal["none", "patch_grid"] = "none"
+    # How latent tokens relate to patches (a ladder of locality priors; docs/tokenizer.md):
+    # "free" = learned tokens without a grid position (RoPE (0, 0)), the paper's literal reading;
+    # "patch_grid" = latent i sits at patch i's (row, col) for the 2D RoPE (num_latents == patches);
+    # "patch_aligned" = patch_grid, and latent i's input also adds patch i's (MAE-masked) embedding,
+    #   read-out i's input adds latent i's up-projection. Attend rules are unchanged.
+    latent_layout: Literal["free", "patch_grid", "patch_aligned"] = "free"
     encoder: TransformerConfig = field(default_factory=TransformerConfig)
     decoder: TransformerConfig = field(default_factory=TransformerConfig)
     mask_prob_max: float = 0.9  # MAE: per image p ~ U(0, mask_prob_max); 0 = no masking

@@ -83,9 +83,10 @@ class Tokenizer(nn.Module):
         De, Dd = cfg.encoder.width, cfg.decoder.width
         P, N = self.num_patches, cfg.num_latents
 
-        if cfg.latent_positions == "patch_grid" and N != P:
-            raise ValueError(f"latent_positions='patch_grid' needs num_latents == patches ({P}), got {N}")
-        latent_grid = self.grid if cfg.latent_positions == "patch_grid" else None
+        self.aligned = cfg.latent_layout == "patch_aligned"
+        if cfg.latent_layout != "free" and N != P:
+            raise ValueError(f"latent_layout={cfg.latent_layout!r} needs num_latents == patches ({P}), got {N}")
+        latent_grid = self.grid if cfg.latent_layout != "free" else None
         self.enc_layout = TokenLayout(
             [("patches", P, self.grid), ("latents", N, latent_grid)],
             attend={"patches": ["patches"], "latents": ["patches", "latents"]})
@@ -141,6 +142,8 @@ class Tokenizer(nn.Module):
             tokens = torch.where(dropped[..., None], self.mask_token.to(tokens.dtype), tokens)
         tokens = tokens + self.patch_pos.to(tokens.dtype)
         latents = self.latent_tokens.to(tokens.dtype).expand(B, T, -1, -1)
+        if self.aligned:  # latent i starts from what patch i shows (masked patches stay masked)
+            latents = latents + tokens
         return torch.cat([tokens, latents], dim=2)
 
     def _bottleneck(self, h: torch.Tensor) -> torch.Tensor:
@@ -163,6 +166,8 @@ class Tokenizer(nn.Module):
         lat = self.from_bottleneck(z)
         lat = lat + self.latent_pos.to(lat.dtype)
         readout = self.readout_tokens.to(lat.dtype).expand(B, T, -1, -1)
+        if self.aligned:  # read-out i starts from latent i
+            readout = readout + lat
         return torch.cat([lat, readout], dim=2)
 
     def _pixels(self, h: torch.Tensor) -> torch.Tensor:

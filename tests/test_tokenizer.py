@@ -17,13 +17,32 @@ def smoke_cfg(**kw) -> TokenizerConfig:
     return dataclasses.replace(load_config("smoke").tokenizer, **kw)
 
 
-@pytest.fixture(scope="module")
-def tok():
+def aligned_cfg(**kw) -> TokenizerConfig:
+    """The small profile's structure at smoke size: patch 7 + pad, patch-aligned latents, space +
+    time layers (context 4, as the smoke tests expect)."""
+    space_time = dict(width=32, depth=2, heads=2, kv_heads=2, temporal_every=2, temporal_mode="time", context=4)
+    base = load_config("smoke").tokenizer
+    return dataclasses.replace(base, patch=7, pad=(6, 6), num_latents=100, bottleneck_dim=4,
+                               latent_layout="patch_aligned",
+                               encoder=dataclasses.replace(base.encoder, **space_time),
+                               decoder=dataclasses.replace(base.decoder, **space_time), **kw)
+
+
+@pytest.fixture(scope="module", params=["smoke", "aligned"])
+def tok(request):
     torch.manual_seed(0)
-    model = Tokenizer(smoke_cfg()).eval()
+    model = Tokenizer(smoke_cfg() if request.param == "smoke" else aligned_cfg()).eval()
     # Non-zero read-out so reconstructions depend on the decoder (it starts at zero by design).
     torch.nn.init.normal_(model.to_pixels.weight, std=0.02)
     return model
+
+
+def test_small_profile_structure():
+    cfg = load_config("small").tokenizer
+    t = Tokenizer(cfg)
+    assert t.grid == (10, 10) and t.num_latents == t.num_patches == 100
+    assert t.encoder.kinds == ("space", "time") and t.decoder.kinds == ("space", "time")
+    assert cfg.encoder.context == cfg.seq_len, "train on clips as long as the context (no unseen offsets)"
 
 
 def frames(B=2, T=6, size=64, seed=0):
@@ -302,10 +321,11 @@ def test_paper_profile_on_meta():
 
 
 @torch.no_grad()
-def test_latents_on_the_patch_grid():
-    """latent_positions='patch_grid': latent i sits at patch i's RoPE position; rules unchanged."""
+@pytest.mark.parametrize("layout", ["patch_grid", "patch_aligned"])
+def test_latents_on_the_patch_grid(layout):
+    """latent i sits at patch i's RoPE position; the attend rules are unchanged."""
     torch.manual_seed(0)
-    t = Tokenizer(smoke_cfg(patch=16, num_latents=16, latent_positions="patch_grid")).eval()
+    t = Tokenizer(smoke_cfg(patch=16, num_latents=16, latent_layout=layout)).eval()
     pos = t.enc_layout.grid_positions()
     P = t.enc_layout.slice("patches")
     L = t.enc_layout.slice("latents")
@@ -315,5 +335,25 @@ def test_latents_on_the_patch_grid():
     y[:, :, L] += 1.0
     torch.testing.assert_close(t.encoder(y, t.enc_layout)[:, :, P], t.encoder(x, t.enc_layout)[:, :, P],
                                rtol=0, atol=1e-6)
-    with pytest.raises(ValueError, match="patch_grid"):
-        Tokenizer(smoke_cfg(num_latents=8, latent_positions="patch_grid"))
+    torch.nn.init.normal_(t.to_pixels.weight, std=0.02)
+    z = t.encode(frames(T=2))
+    z2 = z.clone()
+    z2[:, :, 3] = -z2[:, :, 3]  # latent 3 only
+    d = (t.decode(z2) - t.decode(z)).abs().amax(dim=(0, 1, 4))  # (H, W) influence map
+    assert d.max() > 0
+    with pytest.raises(ValueError, match=layout):
+        Tokenizer(smoke_cfg(num_latents=8, latent_layout=layout))
+
+
+@torch.no_grad()
+def test_patch_aligned_inputs():
+    """patch_aligned: latent i's input = latent token i + patch i's (masked) input token."""
+    torch.manual_seed(0)
+    t = Tokenizer(smoke_cfg(patch=16, num_latents=16, latent_layout="patch_aligned"))
+    x = t._encoder_tokens(frames(T=1).float() / 255, mask=False)
+    P, L = t.enc_layout.slice("patches"), t.enc_layout.slice("latents")
+    torch.testing.assert_close(x[:, :, L], x[:, :, P] + t.latent_tokens)
+    z = torch.rand(2, 1, 16, 8) * 2 - 1
+    y = t._decoder_tokens(z)
+    Ld, R = t.dec_layout.slice("latents"), t.dec_layout.slice("readout")
+    torch.testing.assert_close(y[:, :, R], y[:, :, Ld] + t.readout_tokens)

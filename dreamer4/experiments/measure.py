@@ -285,7 +285,7 @@ def bc_policy_stage(cfg: Config, shared: dict, work_dir: Path) -> BCPolicy:
     prot = protocol(cfg)
     ds = Dataset.open(tok.data_dir)
     key = {"tokenizer": tok.config_hash, "checkpoint": tok.summary["checkpoint_sha256"],
-           "dataset": ds.manifest["identity_hash"], "episodes": [e.sha256 for e in ds.select("train")],
+           "dataset": ds.manifest["identity_hash"], "episodes": _hash([e.sha256 for e in ds.select("train")]),
            "actions": A, "seed": cfg.seed, "protocol": {k: getattr(prot, k) for k in ("bc_steps", "bc_batch",
                                                                                      "bc_hidden", "bc_lr")}}
     path = Path(work_dir) / f"bc_policy-{_hash(key)}" / "policy.pt"

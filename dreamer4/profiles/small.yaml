@@ -1,14 +1,26 @@
 # small (default): a 2-core CPU; the whole cascade from a fresh clone in <= 90 minutes.
 collect: {episodes: 64, length: 1000, workers: 2}
 loader: {batch_size: 16, seq_len: 16, long_seq_len: 32, long_every: 10}
+# tokenizer (docs/tokenizer.md): Crafter draws a 9×9 grid of 7-pixel tiles from pixel 0, so patch 7
+# on frames padded to 70×70 makes each patch one tile; one latent per patch ("patch_aligned"), 100×8 =
+# 800 values per frame. Space + time layers (the efficient transformer), trained on 2-frame clips
+# with a 2-frame context. The paper's MAE (p ~ U(0, 0.9)) and MSE + 0.2·LPIPS loss are kept.
 tokenizer:
   image_size: 64
-  patch: 8
-  num_latents: 32
-  bottleneck_dim: 16
-  encoder: {width: 192, depth: 4, heads: 4, kv_heads: 4, context: 16}
-  decoder: {width: 192, depth: 4, heads: 4, kv_heads: 4, context: 16}
-train: {steps: 3000, time_budget_s: 1200, precision: bf16}
+  patch: 7
+  pad: [6, 6]
+  num_latents: 100
+  bottleneck_dim: 8
+  latent_layout: patch_aligned
+  encoder: {width: 128, depth: 2, heads: 2, kv_heads: 2, temporal_every: 2, temporal_mode: time, context: 2}
+  decoder: {width: 128, depth: 2, heads: 2, kv_heads: 2, temporal_every: 2, temporal_mode: time, context: 2}
+  lr: 0.001
+  batch_size: 8
+  seq_len: 2
+  eval_clips: 48
+# threads 1: on the shared 2-core machine two threads stall in OpenMP barriers whenever a core is
+# taken (measured 5-10x slower per step at load 8-12); one thread is also the benchmarks' setting.
+train: {steps: 3000, time_budget_s: 1200, precision: bf16, threads: 1}
 # dynamics (docs/dynamics.md): N_b·D_b = 512 values → 32 spatial tokens × 16 channels (the
 # cascade's first rows use 8 × 64, as the paper's 64 → 256); sized for ≥ 20 FPS with decode on 2 cores.
 dynamics:

@@ -1,0 +1,218 @@
+"""Does a trained dynamics model predict the game? `dreamer4 eval dynamics --profile P`; docs/dynamics.md.
+
+Two holdout checks on a trained tokenizer + dynamics pair (run folders `runs/<profile>/{tokenizer,
+dynamics}`, latent cache `runs/<profile>/latents`):
+
+1. **Continuations.** N holdout windows of C true context frames + H recorded frames. The model
+   generates the H frames from the C context latents and the *recorded* actions (KV cache, K steps per
+   frame, decoded by the tokenizer with its context prefilled); PSNR / SSIM per frame against the
+   recorded frames. Baselines on the same windows: **copy-last-frame** (the last recorded context frame
+   repeated H times — what a model that ignores actions and dynamics scores) and the **tokenizer
+   ceiling** (decoding the true latents: what a perfect dynamics model would score).
+2. **Long rollouts.** M windows of C context + L ≫ C frames (past the sliding context, so the cache
+   rolls). Per-frame pixel MSE against the recorded frames is expected to grow as the game diverges
+   (enemies move at random); "no blow-up" means it levels off at or below the error of an *unrelated*
+   real frame (the recorded frames of another window at the same step), i.e. the model keeps drawing
+   plausible Crafter frames instead of drifting to noise or saturation. Criteria (both must hold): every
+   value finite; mean MSE over the last quarter ≤ `UNRELATED_FACTOR` × the unrelated-frame MSE; and mean
+   MSE over the last quarter ≤ `PLATEAU_FACTOR` × the second quarter's (it has stopped growing).
+
+Results: `results/dynamics/<profile>/rollouts.{json,md}` (run_record provenance, the checkpoints'
+hashes, per-step curves), written atomically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dreamer4.config import Config, run_record
+from dreamer4.io import atomic_write_json, atomic_write_text
+
+UNRELATED_FACTOR = 1.25
+PLATEAU_FACTOR = 1.5
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _scores(pixels: np.ndarray, truth: np.ndarray) -> dict:
+    """uint8 (N, H, h, w, 3) vs (N, H, h, w, 3) → mean PSNR / SSIM, per-step curves, per-window PSNR."""
+    from dreamer4.metrics.image import psnr, ssim
+
+    p, s = psnr(pixels, truth, cap_db=100.0), ssim(pixels, truth)
+    return {"psnr": float(p.mean()), "ssim": float(s.mean()), "psnr_by_step": p.mean(0).tolist(),
+            "ssim_by_step": s.mean(0).tolist(), "psnr_per_window": p.mean(1).tolist()}
+
+
+def _mse_by_step(pixels: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    d = pixels.astype(np.float64) / 255.0 - truth.astype(np.float64) / 255.0
+    return (d ** 2).mean(axis=(0, 2, 3, 4))  # (H,)
+
+
+@torch.inference_mode()
+def generate(model, tok, cfg: Config, win, batch: int, seed: int) -> np.ndarray:
+    """The model's decoded continuation of every window from its true context and recorded actions."""
+    from dreamer4.sampling import InteractiveSampler, StreamDecoder
+    from dreamer4.tokenizer import to_uint8
+
+    device = next(model.parameters()).device
+    C, H, out = win.context, win.horizon, []
+    for k, i in enumerate(range(0, len(win.ids), batch)):
+        sl = slice(i, min(i + batch, len(win.ids)))
+        z = torch.from_numpy(win.z[sl]).to(device)
+        a = torch.from_numpy(win.action[sl]).to(device)
+        mask = torch.from_numpy(win.mask[sl]).to(device)
+        g = torch.Generator(device=device).manual_seed(seed + k)
+        sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=StreamDecoder(tok, z.shape[0]))
+        res = sampler.generate(H, batch_size=z.shape[0], context=z[:, :C], context_action=a[:, :C],
+                               context_mask=mask[:, :C], actions=a[:, C:], generator=g, decode=True)
+        out.append(to_uint8(res["pixels"]).cpu().numpy())
+    return np.concatenate(out)
+
+
+def continuation_check(model, tok, cfg: Config, win, batch: int) -> dict:
+    from dreamer4.experiments.actgen import tokenizer_ceiling
+
+    t0 = time.perf_counter()
+    gen = generate(model, tok, cfg, win, batch, cfg.seed)
+    gen_s = time.perf_counter() - t0
+    truth = win.image[:, win.context:]
+    copy = np.repeat(win.image[:, win.context - 1:win.context], win.horizon, axis=1)
+    model_s, copy_s = _scores(gen, truth), _scores(copy, truth)
+    ceiling = tokenizer_ceiling(tok, win, batch)[win.domain[0]]
+    gap = np.asarray(model_s["psnr_per_window"]) - np.asarray(copy_s["psnr_per_window"])
+    rng = np.random.default_rng(cfg.seed)
+    boot = [gap[rng.integers(len(gap), size=len(gap))].mean() for _ in range(1000)]
+    return {"windows": len(win.ids), "context": win.context, "horizon": win.horizon, "generate_s": gen_s,
+            "model": model_s, "copy_last_frame": copy_s,
+            "tokenizer_ceiling": {k: ceiling[k] for k in ("psnr", "ssim", "psnr_by_step", "ssim_by_step")},
+            "psnr_gain_db": float(gap.mean()), "psnr_gain_ci95": [float(np.percentile(boot, 2.5)),
+                                                                  float(np.percentile(boot, 97.5))],
+            "windows_model_better": int((gap > 0).sum()), "beats_copy_last_frame": bool(np.percentile(boot, 2.5) > 0)}
+
+
+def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> dict:
+    t0 = time.perf_counter()
+    gen = generate(model, tok, cfg, win, batch, cfg.seed + 1000)
+    gen_s = time.perf_counter() - t0
+    truth = win.image[:, win.context:]
+    mse = _mse_by_step(gen, truth)
+    unrelated = _mse_by_step(np.roll(truth, 1, axis=0), truth)  # another window's frame, same step
+    q = max(len(mse) // 4, 1)
+    return {"windows": len(win.ids), "context": win.context, "generate_s": gen_s,
+            "pixel_mean_last_quarter": float(gen[:, -q:].mean() / 255.0),
+            "pixel_mean_truth": float(truth.mean() / 255.0), **bounded_error(mse, unrelated)}
+
+
+def bounded_error(mse: np.ndarray, unrelated: np.ndarray) -> dict:
+    """The no-blow-up criteria (module docstring) on per-step MSE curves (L,) of the model and of an
+    unrelated real frame."""
+    mse, unrelated = np.asarray(mse, dtype=np.float64), np.asarray(unrelated, dtype=np.float64)
+    q = max(len(mse) // 4, 1)
+    last, second, unrel = float(mse[-q:].mean()), float(mse[q:2 * q].mean()), float(unrelated[-q:].mean())
+    finite = bool(np.isfinite(mse).all())
+    bounded = finite and last <= UNRELATED_FACTOR * unrel and last <= PLATEAU_FACTOR * second
+    return {"frames": len(mse), "mse_by_step": mse.tolist(), "unrelated_mse_by_step": unrelated.tolist(),
+            "mse_last_quarter": last, "mse_second_quarter": second, "unrelated_mse_last_quarter": unrel,
+            "finite": finite, "criteria": {"unrelated_factor": UNRELATED_FACTOR, "plateau_factor": PLATEAU_FACTOR},
+            "bounded": bool(bounded)}
+
+
+def evaluate_dynamics(cfg: Config, tokenizer_dir: Path | None = None, dynamics_dir: Path | None = None,
+                      latents_dir: Path | None = None, data_dir: Path | None = None, out: Path | None = None,
+                      windows: int = 32, context: int = 8, horizon: int = 16, long_windows: int = 8,
+                      long_frames: int = 128, batch: int = 16) -> dict:
+    """Both checks (module docstring); writes `<out>/rollouts.{json,md}` and returns the record."""
+    from dreamer4.data.episodes import Dataset
+    from dreamer4.experiments.actgen import holdout_windows
+    from dreamer4.experiments.measure import load_dynamics
+    from dreamer4.train.encode import load_tokenizer
+    from dreamer4.train.loop import resolve_device
+
+    runs = cfg.path(cfg.runs_dir)
+    tokenizer_dir = Path(tokenizer_dir or runs / "tokenizer")
+    dynamics_dir = Path(dynamics_dir or runs / "dynamics")
+    latents_dir = Path(latents_dir or runs / "latents")
+    data_dir = Path(data_dir or cfg.path(cfg.data_dir))
+    out = Path(out or Path("results") / "dynamics" / cfg.profile)
+    if context > cfg.dynamics.transformer.context - 1:
+        raise ValueError(f"context={context} must be ≤ dynamics.transformer.context − 1 = "
+                         f"{cfg.dynamics.transformer.context - 1}")
+    if cfg.train.threads is not None:
+        torch.set_num_threads(cfg.train.threads)
+    device = resolve_device(cfg.train.device)
+    tok, tok_info = load_tokenizer(tokenizer_dir, cfg, device)
+    model = load_dynamics(cfg, dynamics_dir, device)
+    ds = Dataset.open(data_dir)
+    domain = [cfg.env.domain]
+    t0 = time.perf_counter()
+    cont = continuation_check(model, tok, cfg, holdout_windows(ds, latents_dir, domain, windows, context, horizon),
+                              batch)
+    long = long_rollout_check(model, tok, cfg, holdout_windows(ds, latents_dir, domain, long_windows, context,
+                                                               long_frames), batch)
+    ckpt = dynamics_dir / "checkpoints" / "last.pt"
+    dyn_results = dynamics_dir / "results.json"
+    import json
+
+    trained = json.loads(dyn_results.read_text()) if dyn_results.is_file() else {}
+    record = {**run_record(cfg, tokenizer=tok_info, dynamics={"run_dir": str(dynamics_dir),
+                                                              "checkpoint_sha256": _sha256(ckpt)}),
+              "dynamics_training": {k: trained.get(k) for k in ("steps", "train_time_s", "train_step_s", "params")},
+              "sampling_steps": cfg.sampling.steps, "context_signal": cfg.sampling.context_signal,
+              "continuation": cont, "long_rollout": long, "eval_s": time.perf_counter() - t0}
+    atomic_write_json(out / "rollouts.json", record)
+    atomic_write_text(out / "rollouts.md", render(record))
+    return record
+
+
+def render(r: dict) -> str:
+    c, lr = r["continuation"], r["long_rollout"]
+    tr = r.get("dynamics_training") or {}
+    m, cp, ce = c["model"], c["copy_last_frame"], c["tokenizer_ceiling"]
+    mse, unrel = np.asarray(lr["mse_by_step"]), np.asarray(lr["unrelated_mse_by_step"])
+    marks = sorted({0, 15, 31, 63, 95, len(mse) - 1} & set(range(len(mse))))
+    lines = [
+        f"# Dynamics on holdout ({r['config']['profile']} profile)",
+        "",
+        f"Config hash `{r['config_hash']}`, commit `{r['provenance'].get('git_commit')}`; dynamics trained "
+        f"{tr.get('steps')} steps in {(tr.get('train_time_s') or 0) / 60:.1f} min; K = {r['sampling_steps']} "
+        f"sampling steps, context signal {r['context_signal']}. Evaluation took {r['eval_s']:.0f} s.",
+        "",
+        f"## {c['horizon']}-frame continuations ({c['windows']} holdout windows, {c['context']} context frames, "
+        "recorded actions)",
+        "",
+        "| frames | PSNR (dB) | SSIM |",
+        "|---|---|---|",
+        f"| model | {m['psnr']:.2f} | {m['ssim']:.3f} |",
+        f"| copy last context frame | {cp['psnr']:.2f} | {cp['ssim']:.3f} |",
+        f"| tokenizer ceiling (true latents decoded) | {ce['psnr']:.2f} | {ce['ssim']:.3f} |",
+        "",
+        f"Model − copy: {c['psnr_gain_db']:+.2f} dB (95% bootstrap CI over windows "
+        f"[{c['psnr_gain_ci95'][0]:+.2f}, {c['psnr_gain_ci95'][1]:+.2f}]); model better on "
+        f"{c['windows_model_better']}/{c['windows']} windows → "
+        f"**{'beats' if c['beats_copy_last_frame'] else 'does not beat'} copy-last-frame**.",
+        "",
+        "PSNR by generated step (model / copy): " + ", ".join(
+            f"{t + 1}: {m['psnr_by_step'][t]:.1f}/{cp['psnr_by_step'][t]:.1f}"
+            for t in sorted({0, 3, 7, c['horizon'] - 1} & set(range(c['horizon'])))),
+        "",
+        f"## {lr['frames']}-frame rollouts ({lr['windows']} windows, {lr['context']} context frames)",
+        "",
+        "| step | " + " | ".join(str(t + 1) for t in marks) + " |",
+        "|---|" + "---|" * len(marks),
+        "| pixel MSE, model vs recorded | " + " | ".join(f"{mse[t]:.4f}" for t in marks) + " |",
+        "| pixel MSE, unrelated real frame | " + " | ".join(f"{unrel[t]:.4f}" for t in marks) + " |",
+        "",
+        f"Last quarter {lr['mse_last_quarter']:.4f} vs unrelated {lr['unrelated_mse_last_quarter']:.4f} "
+        f"(limit ×{lr['criteria']['unrelated_factor']}) and vs second quarter {lr['mse_second_quarter']:.4f} "
+        f"(limit ×{lr['criteria']['plateau_factor']}); mean pixel {lr['pixel_mean_last_quarter']:.3f} "
+        f"(recorded {lr['pixel_mean_truth']:.3f}) → **{'bounded' if lr['bounded'] else 'NOT bounded'}**.",
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,93 @@
+"""`dreamer4 eval dynamics` (dreamer4.experiments.rollouts): the no-blow-up rule on hand-made curves,
+and the whole evaluation on a smoke tokenizer + dynamics pair trained on a synthetic dataset."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dreamer4.config import load_config
+from dreamer4.experiments.rollouts import PLATEAU_FACTOR, UNRELATED_FACTOR, bounded_error
+
+
+def test_bounded_error_rules():
+    unrelated = np.full(16, 0.05)
+    plateau = np.minimum(np.arange(16) * 0.01, 0.04)
+    assert bounded_error(plateau, unrelated)["bounded"]
+    growing = np.linspace(0.001, 0.06, 16)  # under the unrelated level ×1.25 but still climbing
+    r = bounded_error(growing, unrelated)
+    assert r["mse_last_quarter"] > PLATEAU_FACTOR * r["mse_second_quarter"] and not r["bounded"]
+    drift = np.full(16, UNRELATED_FACTOR * 0.05 + 0.01)  # flat, but worse than any real frame
+    assert not bounded_error(drift, unrelated)["bounded"]
+    nan = plateau.copy()
+    nan[3] = np.nan
+    assert not bounded_error(nan, unrelated)["finite"] and not bounded_error(nan, unrelated)["bounded"]
+    r = bounded_error(plateau, unrelated)
+    assert r["frames"] == 16 and r["mse_last_quarter"] == pytest.approx(0.04)
+    assert r["mse_second_quarter"] == pytest.approx(np.mean(plateau[4:8]))
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    """Synthetic 64×64 episodes → 4-step smoke tokenizer → latent cache → 4-step smoke dynamics."""
+    from dreamer4.data.episodes import Episode, write_dataset
+    from dreamer4.train.dynamics import train_dynamics
+    from dreamer4.train.encode import encode_dataset
+    from dreamer4.train.tokenizer import train_tokenizer
+
+    root = tmp_path_factory.mktemp("rollouts")
+    rng = np.random.default_rng(0)
+    eps, splits = [], []
+    for i in range(4):
+        n = 24
+        base = rng.integers(0, 256, (1, 64, 64, 3))
+        image = np.clip(base + np.arange(n)[:, None, None, None] * 3, 0, 255).astype(np.uint8)  # slow fade
+        eps.append(Episode(image=image, action=np.arange(n) % 17, reward=np.zeros(n, np.float32),
+                           done=np.arange(n) == n - 1, discount=np.ones(n, np.float32),
+                           events=np.zeros((n, 1), bool), achievements=np.zeros((n, 1), np.int32),
+                           inventory=np.zeros((n, 0), np.int32), event_names=("collect_wood",),
+                           inventory_names=(), domain="overworld", seed=i))
+        splits.append("holdout" if i == 3 else "train")
+    write_dataset(root / "data", eps, splits, identity={"synthetic": True})
+    cfg = load_config("smoke", overrides=["train.steps=4", "train.ckpt_every=2", "train.eval_every=2",
+                                          "optim.warmup_steps=1"])
+    train_tokenizer(cfg, root / "tokenizer", root / "data")
+    encode_dataset(cfg, root / "tokenizer", root / "data", root / "latents")
+    train_dynamics(cfg, root / "dynamics", root / "latents", root / "data")
+    dirs = dict(tokenizer_dir=root / "tokenizer", dynamics_dir=root / "dynamics", latents_dir=root / "latents",
+                data_dir=root / "data")
+    proto = dict(windows=3, context=2, horizon=3, long_windows=2, long_frames=8, batch=2)
+    return cfg, root, dirs, proto
+
+
+def test_evaluate_dynamics_end_to_end(pipeline):
+    from dreamer4.data.episodes import Dataset
+    from dreamer4.experiments.actgen import holdout_windows
+    from dreamer4.experiments.rollouts import evaluate_dynamics
+    from dreamer4.metrics.image import psnr
+
+    cfg, root, dirs, proto = pipeline
+    r = evaluate_dynamics(cfg, **dirs, out=root / "out", **proto)
+    c, lr = r["continuation"], r["long_rollout"]
+    assert c["windows"] == 3 and len(c["model"]["psnr_by_step"]) == 3 and lr["frames"] == 8
+    assert np.isfinite(c["model"]["psnr"]) and lr["finite"]
+    # the copy-last-frame baseline, recomputed by hand on the same windows
+    win = holdout_windows(Dataset.open(dirs["data_dir"]), dirs["latents_dir"], ["overworld"], 3, 2, 3)
+    copy = np.repeat(win.image[:, 1:2], 3, axis=1)
+    assert c["copy_last_frame"]["psnr"] == pytest.approx(psnr(copy, win.image[:, 2:], cap_db=100.0).mean())
+    assert c["beats_copy_last_frame"] == (c["psnr_gain_ci95"][0] > 0)
+    saved = json.loads((root / "out" / "rollouts.json").read_text())
+    assert saved["config_hash"] == r["config_hash"] and "git_commit" in saved["provenance"]
+    md = (root / "out" / "rollouts.md").read_text()
+    assert "copy last context frame" in md and "8-frame rollouts" in md
+    # same seed, same machine → same numbers
+    again = evaluate_dynamics(cfg, **dirs, out=root / "out2", **proto)
+    assert again["continuation"]["model"] == c["model"] and again["long_rollout"]["mse_by_step"] == lr["mse_by_step"]
+
+
+def test_context_must_fit_the_window(pipeline):
+    from dreamer4.experiments.rollouts import evaluate_dynamics
+
+    cfg, root, dirs, proto = pipeline
+    with pytest.raises(ValueError, match="context=4 must be ≤ dynamics.transformer.context − 1 = 3"):
+        evaluate_dynamics(cfg, **dirs, out=root / "bad", **{**proto, "context": 4})
