@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 PROFILE ?= small
 STAMP   := .venv/.installed
 
-.PHONY: install test bench table-ablations table-actgen table-diamond clean-venv
+.PHONY: install test bench world-model table-ablations table-actgen table-diamond clean-venv
 
 install: $(STAMP)
 
@@ -20,6 +20,15 @@ test: install
 
 bench: install
 	$(PY) -m pytest -q benchmarks --benchmark-only
+
+# One world model end to end (docs/dynamics.md): data, tokenizer, latents, dynamics, then the
+# holdout checks (continuations vs copy-last-frame, long rollouts) → results/dynamics/$(PROFILE)/.
+world-model: install
+	$(PY) -m dreamer4 data collect --profile $(PROFILE)
+	$(PY) -m dreamer4 train tokenizer --profile $(PROFILE)
+	$(PY) -m dreamer4 encode --profile $(PROFILE)
+	$(PY) -m dreamer4 train dynamics --profile $(PROFILE)
+	$(PY) -m dreamer4 eval dynamics --profile $(PROFILE)
 
 # The design cascade (tab:ablations): resumable; finished rows are skipped.
 table-ablations: install

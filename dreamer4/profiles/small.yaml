@@ -21,12 +21,14 @@ tokenizer:
 # threads 1: on the shared 2-core machine two threads stall in OpenMP barriers whenever a core is
 # taken (measured 5-10x slower per step at load 8-12); one thread is also the benchmarks' setting.
 train: {steps: 3000, time_budget_s: 1200, precision: bf16, threads: 1}
-# dynamics (docs/dynamics.md): N_b·D_b = 512 values → 32 spatial tokens × 16 channels (the
-# cascade's first rows use 8 × 64, as the paper's 64 → 256); sized for ≥ 20 FPS with decode on 2 cores.
+# dynamics (docs/dynamics.md): N_b·D_b = 800 values → 32 spatial tokens × 25 channels (the
+# cascade's first rows use 8 × 100, as the paper's 64 → 256); sized for ≥ 20 FPS with decode on 2 cores.
+# Depth 6 with a time layer every 2 (S T S T S T): at this depth "every 4" would leave one time layer,
+# last, after which no layer could move what it brought from the past across space.
 dynamics:
   spatial_tokens: 32
   registers: 4
-  transformer: {width: 128, depth: 4, heads: 4, kv_heads: 1, temporal_every: 4, temporal_mode: time, context: 16}
+  transformer: {width: 128, depth: 6, heads: 4, kv_heads: 1, temporal_every: 2, temporal_mode: time, context: 16}
 sampling: {steps: 4, eval_rollouts: 4, eval_context: 4, eval_frames: 12}
 # agent (docs/agent.md): 2-core CPU. Acting costs ~40 ms per env frame (the tokenizer encoder
 # dominates), so the evaluation is 16 episodes × 500 steps per row (stock Crafter's episodes: 10000).
