@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 PROFILE ?= small
 STAMP   := .venv/.installed
 
-.PHONY: install test bench world-model table-ablations table-actgen table-diamond clean-venv
+.PHONY: install test bench world-model table-ablations table-actgen table-diamond figures notebooks clean-venv
 
 install: $(STAMP)
 
@@ -43,6 +43,18 @@ table-actgen: install
 # The offline diamond challenge (tab:rl_success, tab:rl_timing).
 table-diamond: install
 	$(PY) -m dreamer4 diamond eval --profile $(PROFILE)
+
+# Paper figures and tab:inference from result files only → results/figures/$(PROFILE)/ (docs/figures.md).
+# Every figure is attempted; one whose results are missing says which target makes them, and the
+# target then fails.
+FIGURES := fig_nfe fig_actgen fig_rl fig_rlabl fig_openl tab_inference
+
+figures: install
+	@status=0; for f in $(FIGURES); do $(PY) -m paper_figs.$$f --profile $(PROFILE) || status=1; done; exit $$status
+
+# Results notebooks, regenerated and executed headless → results/notebooks/{ablations,actgen,diamond}.ipynb.
+notebooks: install
+	$(PY) -m paper_figs.make_notebooks --profile $(PROFILE) --execute
 
 clean-venv:
 	rm -rf .venv

@@ -31,13 +31,16 @@ per row).
 Result files: `results/actgen/<profile>/<row>.json` (`dreamer4.experiments.cascade.make_record`:
 metrics, run_record provenance, spec version, row diff; plus the measured `protocol`), written
 atomically; a row is re-measured when its config hash, the spec version or the measured protocol
-change. Tables: `table.{md,csv,tex}` next to them, rendered by `dreamer4.report.tables`.
+change. Tables: `table.{md,csv,tex}` next to them, rendered by `dreamer4.report.tables`. Frames of
+a few windows per row for the rollout strip (`paper_figs/fig_openl.py`): `frames/<row>.{npz,json}`
+(`write_frames`), written with the row's result.
 
 Dimension letters: N windows, T = C + H frames per window, B windows per generation batch.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import sys
@@ -71,7 +74,7 @@ from dreamer4.experiments.spec import (
     resolve,
     select,
 )
-from dreamer4.io import atomic_write_json, atomic_write_text
+from dreamer4.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 SPEC_PATH = REPO_ROOT / "ablations" / "actgen.yaml"
 TOTAL_HOURS = 2541  # the VPT dataset of the paper's §4.3
@@ -87,6 +90,8 @@ PANEL_KEYS = ("id", "name", "figure", "eval_domains", "zero", "full", "rows")
 MEASURE_KEYS = ("horizon", "context", "windows", "seed")
 PROTOCOL_KEYS = MEASURE_KEYS + ("batch", "bootstrap", "sigma")
 NOT_RESOLVED = "not resolved at this scale"
+FRAME_WINDOWS = 2  # windows per evaluation domain whose frames are kept (`write_frames`, fig:openl)
+FRAMES_FORMAT = 1  # bump when the frames file layout changes
 
 
 # --------------------------------------------------------------------------- spec
@@ -384,8 +389,10 @@ def tokenizer_ceiling(tok, win: Windows, batch: int) -> dict:
     return _summarise(pixels, win)
 
 
-def generate_scores(model, tok, cfg: Config, win: Windows, *, actions: bool, batch: int, seed: int) -> dict:
-    """The protocol for one model (module docstring, step 3); `actions=False`: unlabeled throughout."""
+def generate_scores(model, tok, cfg: Config, win: Windows, *, actions: bool, batch: int, seed: int,
+                    frames: Path | None = None) -> dict:
+    """The protocol for one model (module docstring, step 3); `actions=False`: unlabeled throughout.
+    `frames`: also keep a few windows' frames there for the rollout strip (`write_frames`)."""
     import torch
 
     from dreamer4.sampling import InteractiveSampler, StreamDecoder
@@ -405,7 +412,45 @@ def generate_scores(model, tok, cfg: Config, win: Windows, *, actions: bool, bat
             context_action=a[:, :C] if actions and C else None, context_mask=mask[:, :C] if actions and C else None,
             actions=a[:, C:] if actions else None, generator=g, decode=True)
         pixels.append(to_uint8(out["pixels"]).cpu().numpy())
+    if frames is not None:
+        write_frames(frames, win, np.concatenate(pixels), cfg, actions)
     return _summarise(pixels, win)
+
+
+def frames_path(results_root: str | Path, spec: Spec, profile: str, row_id: str) -> Path:
+    """`results/actgen/<profile>/frames/<row>.npz` (+ its `.json` sidecar): the rollout strip's frames."""
+    return results_dir(results_root, spec, profile) / "frames" / f"{row_id}.npz"
+
+
+def write_frames(path: str | Path, win: Windows, pixels: np.ndarray, cfg: Config, eval_actions: bool,
+                 per_domain: int = FRAME_WINDOWS) -> Path:
+    """The first `per_domain` windows of every domain as uint8 arrays, for `paper_figs/fig_openl.py`.
+
+    `<row>.npz`: `truth`, `generated` (W, H, h, w, 3) the recorded and the generated frames of the
+    H generated steps; `context` (W, h, w, 3) the last context frame (absent when C = 0); `action`
+    (W, H) the recorded actions, `action[:, t]` produced frame t (fed only when `eval_actions`).
+    `<row>.json`: what the arrays are, the windows, the row's config hash, provenance. Both atomic,
+    the sidecar last (a reader checks the sidecar's config hash against the row's result file)."""
+    from dreamer4.config import provenance
+    from dreamer4.envs.crafter import ACTION_NAMES
+
+    path = Path(path)
+    keep = [i for d in dict.fromkeys(win.domain) for i in [j for j, x in enumerate(win.domain) if x == d][:per_domain]]
+    C = win.context
+    arrays = {"truth": win.image[keep, C:], "generated": pixels[keep], "action": win.action[keep, C:]}
+    if C:
+        arrays["context"] = win.image[keep, C - 1]
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+    meta = {"format": FRAMES_FORMAT, "experiment": "actgen", "profile": cfg.profile, "config_hash": config_hash(cfg),
+            "context": C, "horizon": win.horizon, "eval_actions": bool(eval_actions),
+            "windows": [{"id": win.ids[i], "domain": win.domain[i]} for i in keep],
+            "arrays": {k: [list(v.shape), str(v.dtype)] for k, v in arrays.items()},
+            "action_names": list(ACTION_NAMES) if cfg.dynamics.action_space == "crafter" else None,
+            "provenance": provenance()}
+    atomic_write_json(path.with_suffix(".json"), meta)
+    return path
 
 
 # --------------------------------------------------------------------------- shared stages and rows
@@ -442,8 +487,10 @@ def prepare_shared(tok_cfg: Config, protocol: dict, eval_domains: Iterable[str],
             "ceiling": ceiling, "device": device}
 
 
-def measure(row: ResolvedRow, shared: dict, out_dir: Path, protocol: dict, progress: Callable) -> dict:
-    """Train the row's dynamics model (resumable) and evaluate it on every evaluation domain."""
+def measure(row: ResolvedRow, shared: dict, out_dir: Path, protocol: dict, progress: Callable,
+            frames: Path | None = None) -> dict:
+    """Train the row's dynamics model (resumable) and evaluate it on every evaluation domain;
+    `frames`: where to keep the rollout strip's frames (`write_frames`)."""
     from dreamer4.dynamics import DynamicsModel
     from dreamer4.train.checkpoint import load_model_weights
     from dreamer4.train.dynamics import train_dynamics
@@ -465,7 +512,7 @@ def measure(row: ResolvedRow, shared: dict, out_dir: Path, protocol: dict, progr
     win = shared["windows"]
     progress(f"evaluate ({len(win.ids)} windows{'' if actions else ', unlabeled'})")
     domains = generate_scores(model, shared["tokenizer"], cfg, win, actions=actions, batch=protocol["batch"],
-                              seed=protocol["seed"])
+                              seed=protocol["seed"], frames=frames)
     final = record.get("final", {})
     return {
         "psnr": float(np.mean([v for d in domains.values() for v in d["psnr_per_window"]])),
@@ -542,7 +589,8 @@ def run_actgen(profile: str, spec_path: str | Path = SPEC_PATH, rows: Iterable[s
     for k, row in enumerate(todo):
         progress.start_row(row, f"{k + 1}/{len(todo)}")
         t0 = time.perf_counter()
-        metrics = measure(row, shared, root / f"{row.id}-{row.config_hash}", protocol, progress)
+        metrics = measure(row, shared, root / f"{row.id}-{row.config_hash}", protocol, progress,
+                          frames=frames_path(results_root, spec.spec, profile, row.id))
         record = make_record(spec.spec, profile, row, metrics, time.perf_counter() - t0)
         record["protocol"] = measured_protocol(protocol, row.config)
         atomic_write_json(result_path(results_root, spec.spec, profile, row.id), record)
