@@ -260,6 +260,10 @@ class TrainConfig:
     ckpt_every: int = 200
     log_every: int = 10
     threads: int | None = None  # torch intra-op threads; None = torch's default
+    # Multi-process training under torchrun (dreamer4.train.distributed, docs/scaling.md): "auto" =
+    # none for one process, else fsdp at the gpu/paper profiles and ddp below them. The global
+    # batch stays the configured one whatever the world size (each rank trains on B/N rows).
+    parallel: Literal["auto", "none", "ddp", "fsdp"] = "auto"
 
 
 @dataclass
@@ -603,9 +607,24 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# Fields that choose how a run executes, not what it computes (the DDP test proves N ranks × B/N
+# equal 1 rank × B), left out of the hash so that results stay current across them.
+EXECUTION_ONLY = {TrainConfig: ("parallel",)}
+
+
+def _hashed(cfg: Any) -> dict:
+    d = to_dict(cfg)
+    for cls, keys in EXECUTION_ONLY.items():
+        for sub in [d] if isinstance(cfg, cls) else [d[f.name] for f in dataclasses.fields(cfg)
+                                                      if isinstance(getattr(cfg, f.name), cls)]:
+            for k in keys:
+                sub.pop(k, None)
+    return d
+
+
 def config_hash(cfg: Any) -> str:
-    """Short stable hash of the resolved config (canonical JSON)."""
-    blob = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":"), default=list)
+    """Short stable hash of the resolved config (canonical JSON), without `EXECUTION_ONLY` fields."""
+    blob = json.dumps(_hashed(cfg), sort_keys=True, separators=(",", ":"), default=list)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
