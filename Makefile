@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 PROFILE ?= small
 STAMP   := .venv/.installed
 
-.PHONY: install test bench world-model table-ablations table-actgen table-diamond figures notebooks clean-venv
+.PHONY: install test bench world-model table-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv
 
 install: $(STAMP)
 
@@ -34,6 +34,11 @@ world-model: install
 table-ablations: install
 	$(PY) -m dreamer4 cascade run --profile $(PROFILE)
 	$(PY) -m dreamer4 cascade table --profile $(PROFILE)
+
+# fig:nfe: FVD vs sampling steps K, shortcut vs diffusion forcing (ablations/nfe.yaml) → results/nfe/.
+figure-nfe: install
+	$(PY) -m dreamer4 cascade run --spec ablations/nfe.yaml --profile $(PROFILE)
+	$(PY) -m paper_figs.fig_nfe --profile $(PROFILE)
 
 # Action generalization (fig:actgen).
 table-actgen: install

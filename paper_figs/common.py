@@ -37,8 +37,7 @@ def make_command(experiment: str, profile: str) -> str:
         "ablations": f"make table-ablations PROFILE={profile}",
         "actgen": f"make table-actgen PROFILE={profile}",
         "diamond": f"make table-diamond PROFILE={profile}",
-        # no make target runs this spec: the CLI does
-        "nfe": f"dreamer4 cascade run --spec ablations/nfe.yaml --profile {profile}",
+        "nfe": f"make figure-nfe PROFILE={profile}",
     }[experiment]
 
 

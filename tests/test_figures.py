@@ -182,7 +182,7 @@ def test_missing_or_stale_input_names_the_command(results, tmp_path, capsys):
     from paper_figs import fig_actgen, fig_nfe, fig_openl, fig_rl
 
     empty = ["--profile", PROFILE, "--results", str(tmp_path / "none"), "--out", str(tmp_path)]
-    for module, command in ((fig_nfe, "`dreamer4 cascade run --spec ablations/nfe.yaml --profile smoke`"),
+    for module, command in ((fig_nfe, "`make figure-nfe PROFILE=smoke`"),
                             (fig_actgen, "`make table-actgen PROFILE=smoke`"),
                             (fig_rl, "`make table-diamond PROFILE=smoke`")):
         assert module.main(empty) == 2
