@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 PROFILE ?= small
 STAMP   := .venv/.installed
 
-.PHONY: install test bench world-model table-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv
+.PHONY: install test bench regress regress-baseline world-model table-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv
 
 install: $(STAMP)
 
@@ -20,6 +20,20 @@ test: install
 
 bench: install
 	$(PY) -m pytest -q benchmarks --benchmark-only
+
+# Regression gates (docs/cascade.md "Regression gates"): exit 1 when normalized FPS falls > 15% below
+# benchmarks/baselines/$(PROFILE)-fps.json, or the last cascade row's FVD rises above its seed baseline
+# results/ablations/$(PROFILE)/fvd_baseline.json; exit 2 when an input is missing (the message says which
+# command makes it).
+regress: install
+	$(PY) -m dreamer4 regress check --profile $(PROFILE)
+
+# Refreshes the FPS baseline only (seconds). The FVD baseline trains one model per seed:
+# `dreamer4 regress baseline-fvd --profile $(PROFILE) --seeds 0 1 2`.
+regress-baseline: install
+	mkdir -p benchmarks/baselines
+	DREAMER4_BENCH_PROFILE=$(PROFILE) $(PY) -m pytest -q benchmarks/test_bench_regress.py \
+		--benchmark-only --benchmark-json benchmarks/baselines/$(PROFILE)-fps.json
 
 # One world model end to end (docs/dynamics.md): data, tokenizer, latents, dynamics, then the
 # holdout checks (continuations vs copy-last-frame, long rollouts) → results/dynamics/$(PROFILE)/.

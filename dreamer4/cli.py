@@ -243,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_actgen_parser(sub)  # `dreamer4 actgen run|table|show`
 
+    from dreamer4.experiments.regress import add_parser as add_regress_parser
+
+    add_regress_parser(sub)  # `dreamer4 regress check|fps|fvd|baseline-fvd`
+
     enc = sub.add_parser("encode", help="cache a dataset's tokenizer latents")
     _add_common(enc)
     enc.add_argument("--run-dir", default=None, help="tokenizer run folder")

@@ -51,6 +51,7 @@ from dreamer4.config import Config, ConfigError, run_record
 from dreamer4.data.episodes import DatasetError
 from dreamer4.objectives import corrupt, dynamics_loss
 from dreamer4.tokenizer import Tokenizer
+from dreamer4.train.distributed import is_main
 from dreamer4.train.logging import RunDir, read_metrics
 from dreamer4.train.loop import RunningRMS, resolve_device, train_loop, weighted_sum
 from dreamer4.train.tokenizer import BatchStream
@@ -324,9 +325,10 @@ def train_agent(cfg: Config, run_dir: str | Path | None = None, data_dir: str | 
                                     f"(or agent.world_model=false for BC from scratch)")
     record = fit_agent(cfg, run_dir, BatchStream(enc), holdout, dynamics_ckpt=dyn, device=device)
     final = record["final"]
-    print(f"agent: {record['steps']} steps in {record['train_time_s']:.0f}s; holdout BC nll "
-          f"{final.get('holdout_bc', float('nan')):.3f} (acc {final.get('holdout_bc_acc', float('nan')):.3f}), "
-          f"reward nll {final.get('holdout_reward', float('nan')):.4f} → {run_dir}/results.json")
+    if is_main():  # one summary line per run, not per rank
+        print(f"agent: {record['steps']} steps in {record['train_time_s']:.0f}s; holdout BC nll "
+              f"{final.get('holdout_bc', float('nan')):.3f} (acc {final.get('holdout_bc_acc', float('nan')):.3f}), "
+              f"reward nll {final.get('holdout_reward', float('nan')):.4f} → {run_dir}/results.json")
     return record
 
 
@@ -421,7 +423,8 @@ def train_imagine(cfg: Config, run_dir: str | Path | None = None, agent_ckpt: st
     t0 = time.perf_counter()
     record = fit_imagine(cfg, run_dir, BatchStream(enc), holdout, agent_ckpt, device=device)
     final = record["final"]
-    print(f"imagine: {record['steps']} steps in {time.perf_counter() - t0:.0f}s; holdout imagined return "
-          f"{final.get('holdout_return', float('nan')):.4f}, KL to prior {final.get('holdout_kl', float('nan')):.4f} "
-          f"→ {run_dir}/results.json")
+    if is_main():  # one summary line per run, not per rank
+        print(f"imagine: {record['steps']} steps in {time.perf_counter() - t0:.0f}s; holdout imagined return "
+              f"{final.get('holdout_return', float('nan')):.4f}, KL to prior {final.get('holdout_kl', float('nan')):.4f} "
+              f"→ {run_dir}/results.json")
     return record

@@ -3,8 +3,10 @@
 A checkpoint is one file holding everything a run needs to continue *bit for bit*: the model,
 the optimizer, the schedule position (step and wall time spent), the loss normalisers (inside
 the model's or a module's state_dict), the data loader's position, and the RNG states of torch,
-numpy and Python. Resuming from it and training on reproduces the uninterrupted run's losses
-exactly (same machine, same thread count; tested in `tests/test_train_tokenizer.py`).
+numpy and Python (of every rank, in a multi-process run). Resuming from it and training on
+reproduces the uninterrupted run's losses exactly (same machine, same thread count, same world
+size; tested in `tests/test_train_tokenizer.py`). Model and optimizer are stored unwrapped and
+unsharded, so a checkpoint also resumes at another world size (docs/scaling.md).
 
 Why only tensors and primitive containers: `weights_only=True` refuses arbitrary pickles, so a
 checkpoint from an untrusted run cannot execute code. numpy's and Python's RNG states are
@@ -69,29 +71,37 @@ def save_checkpoint(
     path: str | Path,
     *,
     step: int,
-    model: torch.nn.Module,
-    optimizer: torch.optim.Optimizer | None = None,
+    model: torch.nn.Module | dict,
+    optimizer: torch.optim.Optimizer | dict | None = None,
     schedule: dict | None = None,
     loader: dict | None = None,
     extra: dict | None = None,
+    rank_rng: list[dict] | None = None,
 ) -> Path:
-    """Atomically write a checkpoint. `schedule`, `loader` and `extra` must be tensors/primitives."""
+    """Atomically write a checkpoint. `schedule`, `loader` and `extra` must be tensors/primitives.
+
+    `model` / `optimizer` may be given as their state dicts (a sharded run gathers them first;
+    `dreamer4.train.distributed`). `rank_rng`: every rank's RNG state in a multi-process run
+    (the `rng` entry is this process's, i.e. rank 0's)."""
     obj: dict[str, Any] = {
         "format": FORMAT_VERSION,
         "step": int(step),
-        "model": model.state_dict(),
-        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "model": model if isinstance(model, dict) else model.state_dict(),
+        "optimizer": (optimizer if isinstance(optimizer, dict) or optimizer is None else optimizer.state_dict()),
         "schedule": schedule or {},
         "loader": loader or {},
         "rng": rng_state(),
         "extra": extra or {},
     }
+    if rank_rng is not None:
+        obj["rank_rng"] = rank_rng
     return atomic_torch_save(path, obj)
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Load a checkpoint written by `save_checkpoint` (safe: `weights_only=True`)."""
-    obj = torch.load(Path(path), map_location=map_location, weights_only=True)
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", mmap: bool = False) -> dict:
+    """Load a checkpoint written by `save_checkpoint` (safe: `weights_only=True`). `mmap`: map the
+    tensors from the file instead of reading them (N ranks on a node then share the page cache)."""
+    obj = torch.load(Path(path), map_location=map_location, weights_only=True, mmap=mmap)
     if not isinstance(obj, dict) or obj.get("format") != FORMAT_VERSION:
         raise ValueError(f"{path}: not a dreamer4 checkpoint of format {FORMAT_VERSION}")
     return obj

@@ -44,6 +44,7 @@ from dreamer4.dynamics import DynamicsModel
 from dreamer4.objectives import dynamics_loss
 from dreamer4.sampling import InteractiveSampler
 from dreamer4.train.checkpoint import load_checkpoint
+from dreamer4.train.distributed import is_main
 from dreamer4.train.logging import RunDir, read_metrics
 from dreamer4.train.loop import RunningRMS, resolve_device, train_loop, weighted_sum
 from dreamer4.train.tokenizer import BatchStream
@@ -250,8 +251,9 @@ def train_dynamics(cfg: Config, run_dir: str | Path | None = None, latents_dir: 
     del holdout_loader
     record = fit_dynamics(cfg, run_dir, BatchStream(train.batch), holdout, init_from=init_from)
     final = record["final"]
-    print(f"dynamics: {record['steps']} steps in {record['train_time_s']:.0f}s "
-          f"(median step {record['train_step_s'] or float('nan'):.3f}s); holdout loss "
-          f"{final.get('holdout_loss', float('nan')):.4f}, rollout MSE {final.get('rollout_mse', float('nan')):.4f} "
-          f"→ {run_dir}/results.json")
+    if is_main():  # one summary line per run, not per rank
+        print(f"dynamics: {record['steps']} steps in {record['train_time_s']:.0f}s "
+              f"(median step {record['train_step_s'] or float('nan'):.3f}s); holdout loss "
+              f"{final.get('holdout_loss', float('nan')):.4f}, rollout MSE {final.get('rollout_mse', float('nan')):.4f} "
+              f"→ {run_dir}/results.json")
     return record

@@ -11,6 +11,9 @@ A run folder holds
 
 Resuming after a crash: lines logged after the checkpoint being resumed from are dropped
 (`MetricsLog.truncate_after`), so the file always reads as one uninterrupted curve.
+
+Under torchrun only rank 0 writes (config, metrics, results, progress); the other ranks get a
+`NullLog` and a silent bar (`dreamer4.train.distributed`).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from dreamer4.io import atomic_write_json, atomic_write_text
+from dreamer4.train.distributed import is_main
 
 
 def _clean(value: Any) -> Any:
@@ -57,6 +61,22 @@ class MetricsLog:
         self._file.close()
 
 
+class NullLog(MetricsLog):
+    """What ranks other than 0 log to: records are built (and returned) but not written."""
+
+    def __init__(self):
+        self.path = None
+
+    def write(self, step: int, kind: str, **values: Any) -> dict:
+        return {"step": int(step), "kind": kind, **{k: _clean(v) for k, v in values.items()}}
+
+    def truncate_after(self, step: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def read_metrics(path: str | Path, kind: str | None = None) -> list[dict]:
     """All records of a `metrics.jsonl` (optionally of one kind); a torn last line is skipped."""
     path = Path(path)
@@ -87,7 +107,8 @@ class RunDir:
     def open(self, cfg: Any) -> MetricsLog:
         from dreamer4.config import config_hash, dump_yaml
 
-        self.path.mkdir(parents=True, exist_ok=True)
+        if is_main():
+            self.path.mkdir(parents=True, exist_ok=True)
         text = f"# config_hash: {config_hash(cfg)}\n" + dump_yaml(cfg)
         if self.config_path.exists() and self.last_ckpt.exists():
             old = self.config_path.read_text().splitlines()[0]
@@ -95,11 +116,15 @@ class RunDir:
                 raise RuntimeError(
                     f"{self.path} holds a run with a different config ({old}); "
                     f"resume with the same config or choose another run folder")
+        if not is_main():  # every rank checks the config above; only rank 0 writes
+            return NullLog()
         atomic_write_text(self.config_path, text)
         return MetricsLog(self.metrics_path)
 
     def finish(self, record: dict) -> Path:
-        return atomic_write_json(self.results_path, record)
+        if is_main():
+            atomic_write_json(self.results_path, record)
+        return self.results_path
 
 
 class Progress:
@@ -109,12 +134,15 @@ class Progress:
     def __init__(self, total: int, initial: int = 0, desc: str = "train"):
         from tqdm import tqdm
 
+        self.enabled = is_main()  # one bar per run, not per rank
         self.bar = tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True,
-                        disable=not sys.stderr.isatty(), leave=True)
+                        disable=not (self.enabled and sys.stderr.isatty()), leave=True)
         self._tty = sys.stderr.isatty()
         self.desc = desc
 
     def update(self, step: int, **values: Any) -> None:
+        if not self.enabled:
+            return
         self.bar.n = step
         text = {k: f"{v:.4g}" if isinstance(v, float) else str(v) for k, v in values.items()}
         if self._tty:

@@ -23,6 +23,13 @@ is exact, tested).
 Precision. `train.precision='bf16'` wraps `step_fn` in `torch.autocast(bfloat16)` (on CPUs
 with AMX this is several times faster than fp32 matmuls); parameters, optimizer state and the
 loss reduction stay fp32.
+
+Scaling out (`dreamer4.train.distributed`, docs/scaling.md). Under torchrun the loop wraps the
+model (DDP or FSDP per `train.parallel`), runs `step_fn` *through the wrapper* (never on the bare
+module: that would train one model per rank), gives each rank its B/N rows of every global batch,
+averages the logged metrics (and the RunningRMS statistics) over ranks, shares rank 0's clock
+(so the schedule and the time-budget stop agree), and writes checkpoints and logs on rank 0 only.
+With one process all of this reduces to the plain loop above.
 """
 
 from __future__ import annotations
@@ -35,7 +42,8 @@ from typing import Any, Callable, Iterator, Protocol
 import torch
 from torch import nn
 
-from dreamer4.train.checkpoint import load_checkpoint, restore, save_checkpoint
+from dreamer4.train import distributed
+from dreamer4.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from dreamer4.train.logging import Progress, RunDir
 
 
@@ -78,6 +86,7 @@ class RunningRMS(nn.Module):
         assert set(terms) == set(self.names), f"loss terms {sorted(terms)} != normalised terms {sorted(self.names)}"
         if self.training:
             values = torch.stack([terms[n].detach().double() for n in self.names])
+            values = distributed.all_reduce_mean(values)  # the global batch's terms: ranks scale alike
             self.mean_sq.mul_(1.0 - self.rate).add_(self.rate * values.square())
             self.count.add_(1)
         scales = self.rms()
@@ -122,10 +131,15 @@ def autocast(precision: str, device: torch.device):
 
 
 def resolve_device(name: str) -> torch.device:
+    """`train.device` → this process's device; under torchrun this joins the process group first
+    (one GPU per local rank)."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("train.device='cuda' but no CUDA device is available")
+    distributed.init(name)
+    if name == "cuda" and distributed.world_size() > 1:
+        return torch.device("cuda", distributed.local_rank())
     return torch.device(name)
 
 
@@ -146,20 +160,32 @@ def train_loop(
     """Train `model` per `cfg.optim` / `cfg.train`, resuming from `run.last_ckpt` if present.
 
     Returns `{"step", "elapsed_s", "stopped_by", "last_train", "last_eval"}`.
+    Under torchrun `batches` yields global batches (each rank keeps its rows) and every rank
+    returns the same summary; see the module docstring.
     """
     tc = cfg.train
     extra_modules = extra_modules or {}
+    distributed.init(device.type)
+    par = distributed.wrap(model, tc.parallel, cfg.profile, device)  # before the optimizer (FSDP)
+    batches = distributed.shard_batches(batches)
+    distributed.seed_rank_stream(cfg.seed)  # ranks > 0 draw their own noise
     optimizer = make_optimizer(model, cfg.optim)
     metrics = run.open(cfg)
     step, elapsed = 0, 0.0
     if run.last_ckpt.exists():
-        ckpt = load_checkpoint(run.last_ckpt, map_location=device)
-        step = restore(ckpt, model=model, optimizer=optimizer)
+        # FSDP: every rank reads the full state to CPU (memory-mapped) and keeps its shards.
+        fsdp = par.mode == "fsdp"
+        ckpt = load_checkpoint(run.last_ckpt, map_location="cpu" if fsdp else device, mmap=fsdp)
+        par.load(ckpt["model"], optimizer, ckpt.get("optimizer"))
+        step = int(ckpt["step"])
+        distributed.restore_rng(ckpt, cfg.seed, set_rng_state)
         for name, module in extra_modules.items():
             module.load_state_dict(ckpt["extra"][name])
         batches.load_state_dict(ckpt["loader"])
         elapsed = float(ckpt["schedule"]["elapsed_s"])
         metrics.truncate_after(step)
+        del ckpt
+    distributed.barrier()  # every rank has decided fresh-vs-resume before anyone writes
 
     def progress() -> float:
         p = step / tc.steps
@@ -168,16 +194,21 @@ def train_loop(
         return p
 
     def checkpoint() -> None:
-        save_checkpoint(run.last_ckpt, step=step, model=model, optimizer=optimizer,
-                        schedule={"elapsed_s": elapsed}, loader=batches.state_dict(),
-                        extra={k: m.state_dict() for k, m in extra_modules.items()})
+        # Gathering is collective (FSDP; every rank's RNG state); writing is rank 0's.
+        model_state, optim_state = par.model_state(), par.optimizer_state(optimizer)
+        rank_rng = distributed.gather_rng_states(rng_state())
+        if distributed.is_main():
+            save_checkpoint(run.last_ckpt, step=step, model=model_state, optimizer=optim_state,
+                            schedule={"elapsed_s": elapsed}, loader=batches.state_dict(),
+                            extra={k: m.state_dict() for k, m in extra_modules.items()}, rank_rng=rank_rng)
+        distributed.barrier()
 
     def run_eval() -> dict:
         if evaluate is None:
             return {}
         model.eval()
         with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []), torch.no_grad():
-            result = evaluate()
+            result = par.evaluate(evaluate)
         model.train()
         return metrics.write(step, "eval", time_s=elapsed, **result)
 
@@ -187,6 +218,8 @@ def train_loop(
     for m in extra_modules.values():
         m.train()
     while step < tc.steps:
+        if tc.time_budget_s is not None:
+            elapsed = distributed.broadcast_float(elapsed)  # rank 0's clock: same lr, same stop step
         if tc.time_budget_s is not None and elapsed >= tc.time_budget_s:
             stopped_by = "time_budget"
             break
@@ -196,22 +229,23 @@ def train_loop(
         for group in optimizer.param_groups:
             group["lr"] = lr
         with autocast(tc.precision, device):
-            out = step_fn(batch)
+            out = par(step_fn, batch)  # through the DDP/FSDP wrapper, so gradients synchronise
         loss = out["loss"]
-        if not torch.isfinite(loss):
+        if not distributed.all_true(bool(torch.isfinite(loss))):  # every rank stops together
             raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}; metrics: "
                                      f"{ {k: float(v) for k, v in out.items() if torch.is_tensor(v) and v.numel() == 1} }")
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
+        grad_norm = par.clip_grad_norm_(cfg.optim.grad_clip)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         step += 1
         dt = time.perf_counter() - t0
         elapsed += dt
         if step % tc.log_every == 0 or step == tc.steps:
-            values = {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in out.items() if k != "tokens"}
-            if "tokens" in out:
-                values["tokens_per_s"] = float(out["tokens"]) / dt
+            values = {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in out.items()}
+            values = distributed.reduce_metrics(values, sum_keys=("tokens",))  # mean over ranks
+            if "tokens" in values:
+                values["tokens_per_s"] = values.pop("tokens") / dt  # all ranks' tokens
             last_train = metrics.write(step, "train", time_s=elapsed, lr=lr, grad_norm=float(grad_norm),
                                        step_s=dt, **values)
             bar.update(step, loss=values["loss"], lr=lr)
@@ -227,5 +261,6 @@ def train_loop(
     checkpoint()
     bar.close()
     metrics.close()
+    distributed.barrier()  # rank 0's files are complete before any rank returns
     return {"step": step, "elapsed_s": elapsed, "stopped_by": stopped_by,
             "last_train": last_train, "last_eval": last_eval}

@@ -27,6 +27,7 @@ import torch
 from dreamer4.config import Config, run_record
 from dreamer4.metrics.perceptual import LPIPS
 from dreamer4.tokenizer import Tokenizer, to_uint8
+from dreamer4.train.distributed import is_main
 from dreamer4.train.logging import RunDir, read_metrics
 from dreamer4.train.loop import RunningRMS, autocast, resolve_device, train_loop, weighted_sum
 
@@ -172,7 +173,8 @@ def train_tokenizer(cfg: Config, run_dir: str | Path | None = None, data_dir: st
     del holdout_loader
     record = fit_tokenizer(cfg, run_dir, BatchStream(train.batch), holdout)
     final = record["final"]
-    print(f"tokenizer: {record['steps']} steps in {record['train_time_s']:.0f}s; holdout "
-          f"PSNR {final.get('psnr', float('nan')):.2f} dB, SSIM {final.get('ssim', float('nan')):.4f} "
-          f"→ {run_dir}/results.json")
+    if is_main():  # one summary line per run, not per rank
+        print(f"tokenizer: {record['steps']} steps in {record['train_time_s']:.0f}s; holdout "
+              f"PSNR {final.get('psnr', float('nan')):.2f} dB, SSIM {final.get('ssim', float('nan')):.4f} "
+              f"→ {run_dir}/results.json")
     return record
