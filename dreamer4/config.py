@@ -199,6 +199,10 @@ class ObjectiveConfig:
     loss_space: Literal["v", "x"] = "x"  # flow/bootstrap terms measured in v-space or x-space
     ramp: bool = True  # per-frame weight w(τ) = 0.9τ + 0.1; False = uniform weight
     k_max: int = 64  # finest step d_min = 1/k_max (power of two); grid of τ and of d
+    # Share of shortcut frames trained with the bootstrap term (d > d_min). None = the paper's
+    # d ~ 1/U{1, 2, 4, …, K_max}, so only 1/(log2 K_max + 1) of frames (1/7) get the flow term;
+    # the shortcut-models paper (Frans et al.) uses 0.25, i.e. 75% flow frames (docs/dynamics.md).
+    bootstrap_frac: float | None = None
     loss_rms_rate: float = 0.01  # EMA rate of the loss terms' running RMS (paper §3 loss normalization)
 
     def __post_init__(self):
@@ -206,6 +210,8 @@ class ObjectiveConfig:
             raise ConfigError(f"objective.k_max={self.k_max} must be a power of two")
         if not 0.0 < self.loss_rms_rate <= 1.0:
             raise ConfigError(f"objective.loss_rms_rate={self.loss_rms_rate} must lie in (0, 1]")
+        if self.bootstrap_frac is not None and not 0.0 <= self.bootstrap_frac <= 1.0:
+            raise ConfigError(f"objective.bootstrap_frac={self.bootstrap_frac} must lie in [0, 1] (or be null)")
 
 
 @dataclass
@@ -610,15 +616,27 @@ def to_dict(cfg: Any) -> dict:
 # Fields that choose how a run executes, not what it computes (the DDP test proves N ranks × B/N
 # equal 1 rank × B), left out of the hash so that results stay current across them.
 EXECUTION_ONLY = {TrainConfig: ("parallel",)}
+# Fields added after results were stored, hashed only when set away from their default (which
+# reproduces the earlier behaviour exactly), so adding them left those results current.
+ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}}
 
 
 def _hashed(cfg: Any) -> dict:
     d = to_dict(cfg)
+
+    def sections(cls):
+        return [d] if isinstance(cfg, cls) else [d[f.name] for f in dataclasses.fields(cfg)
+                                                 if isinstance(getattr(cfg, f.name), cls)]
+
     for cls, keys in EXECUTION_ONLY.items():
-        for sub in [d] if isinstance(cfg, cls) else [d[f.name] for f in dataclasses.fields(cfg)
-                                                      if isinstance(getattr(cfg, f.name), cls)]:
+        for sub in sections(cls):
             for k in keys:
                 sub.pop(k, None)
+    for cls, defaults in ADDED_LATER.items():
+        for sub in sections(cls):
+            for k, default in defaults.items():
+                if sub.get(k) == default:
+                    sub.pop(k, None)
     return d
 
 

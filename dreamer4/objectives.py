@@ -74,11 +74,16 @@ def check_steps(steps: int, k_max: int) -> None:
 
 def sample_tau_d(shape: tuple[int, ...], cfg: ObjectiveConfig, generator: torch.Generator | None = None,
                  device: torch.device | str | None = None) -> tuple[Tensor, Tensor]:
-    """Per-frame (τ, d). Shortcut: k ~ U{1, 2, …, K_max}, d = 1/k, τ ~ U{0, d, …, 1 − d}.
+    """Per-frame (τ, d). Shortcut: k ~ U{1, 2, …, K_max}, d = 1/k, τ ~ U{0, d, …, 1 − d}; with
+    `cfg.bootstrap_frac` = β: d = d_min with probability 1 − β, else k ~ U{1, 2, …, K_max/2}.
     Diffusion forcing: d = d_min, τ ~ U{0, d_min, …, 1 − d_min}."""
     check_k_max(cfg.k_max)
     levels = int(math.log2(cfg.k_max)) + 1
-    if cfg.shortcut:
+    if cfg.shortcut and cfg.bootstrap_frac is not None and levels > 1:
+        coarse = torch.randint(0, levels - 1, shape, generator=generator, device=device)
+        is_boot = torch.rand(shape, generator=generator, device=device) < cfg.bootstrap_frac
+        j = torch.where(is_boot, coarse, torch.full_like(coarse, levels - 1))
+    elif cfg.shortcut:
         j = torch.randint(0, levels, shape, generator=generator, device=device)
     else:
         j = torch.full(shape, levels - 1, dtype=torch.long, device=device)

@@ -260,6 +260,30 @@ def test_tau_d_distribution_shortcut():
     assert float(tau.max()) <= 1 - 1 / 64 and float(tau.min()) == 0.0
 
 
+def test_tau_d_distribution_with_a_bootstrap_fraction():
+    """objective.bootstrap_frac = β: d = d_min with probability 1 − β, the coarser steps share β."""
+    n = 200_000
+    tau, d = sample_tau_d((n,), cfg(shortcut=True, bootstrap_frac=0.25), generator=torch.Generator().manual_seed(3))
+    k = (1 / d).round().long()
+    assert abs(float((k == 64).float().mean()) - 0.75) < 0.005
+    for level in [2 ** i for i in range(6)]:
+        assert abs(float((k == level).float().mean()) - 0.25 / 6) < 0.003
+    idx = tau * k
+    assert torch.allclose(idx, idx.round(), atol=1e-6), "τ must lie on d's grid"
+    _, d0 = sample_tau_d((1000,), cfg(shortcut=True, bootstrap_frac=0.0), generator=torch.Generator().manual_seed(4))
+    assert torch.all(d0 == 1 / 64)
+
+
+def test_bootstrap_fraction_leaves_older_hashes_alone():
+    from dreamer4.config import ConfigError, config_hash, load_config
+
+    base = load_config("small")
+    assert config_hash(base) == config_hash(load_config("small", overrides=["objective.bootstrap_frac=null"]))
+    assert config_hash(base) != config_hash(load_config("small", overrides=["objective.bootstrap_frac=0.25"]))
+    with pytest.raises(ConfigError, match="bootstrap_frac=1.5"):
+        load_config("small", overrides=["objective.bootstrap_frac=1.5"])
+
+
 def test_tau_d_distribution_diffusion_forcing():
     n = 64_000
     tau, d = sample_tau_d((n,), cfg(shortcut=False), generator=torch.Generator().manual_seed(1))
