@@ -301,6 +301,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    from dreamer4.config import code_version
+
+    code_version()  # the code this run starts from (results written hours later still name it)
     try:
         args.func(args)
     except ConfigError as e:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import hashlib
 import json
 import os
@@ -677,14 +678,22 @@ def _version(module: str) -> str | None:
         return None
 
 
+@functools.lru_cache(maxsize=None)
+def code_version() -> tuple[str | None, bool | None]:
+    """(commit, dirty) of the checkout, read once per process: the CLI reads it at start, so a long
+    run records the code it started from, not whatever HEAD is when its results are written."""
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return _git("rev-parse", "HEAD"), (bool(status) if status is not None else None)
+
+
 def provenance(extra: dict | None = None) -> dict:
     """Where a result came from: code version, libraries, machine."""
     import torch
 
-    status = _git("status", "--porcelain", "--untracked-files=no")
+    commit, dirty = code_version()
     record = {
-        "git_commit": _git("rev-parse", "HEAD"),
-        "git_dirty": bool(status) if status is not None else None,
+        "git_commit": commit,
+        "git_dirty": dirty,
         "python": sys.version.split()[0],
         "versions": {
             name: _version(name)

@@ -50,6 +50,18 @@ def _code(text: str):
     return new_code_cell(textwrap.dedent(text).strip())
 
 
+def _figure(name: str):
+    """A cell drawing `paper_figs.<name>` from the results (a message instead when they are missing)."""
+    return _code(f"""
+        from paper_figs import {name}
+
+        data = common.try_load({name}.load, RESULTS, PROFILE)
+        if data:
+            {name}.plot(data)
+            plt.show()
+        """)
+
+
 def _header(title: str, what: str, profile: str) -> list:
     return [_md(f"""
         # {title}
@@ -99,17 +111,12 @@ def _ablations() -> list:
             4 steps approaches diffusion forcing with 64.
             """),
         _code("""
-            from paper_figs import fig_nfe
-
             table, claims = build(load_spec(common.SPECS["nfe"]), PROFILE, RESULTS)
             display(Markdown(to_markdown(table)))
             if claims:
                 display(Markdown(claims))
-            data = common.try_load(fig_nfe.load, RESULTS, PROFILE)
-            if data:
-                fig_nfe.plot(data)
-                plt.show()
             """),
+        _figure("fig_nfe"),
         _md("## tab:inference — our models beside the paper's"),
         _code("""
             from paper_figs import tab_inference
@@ -152,23 +159,9 @@ def _actgen() -> list:
             display(Markdown(to_markdown(A.build_table(spec, PROFILE, rows, records, why))))
             """),
         _md("## fig:actgen"),
-        _code("""
-            from paper_figs import fig_actgen
-
-            data = common.try_load(fig_actgen.load, RESULTS, PROFILE)
-            if data:
-                fig_actgen.plot(data)
-                plt.show()
-            """),
+        _figure("fig_actgen"),
         _md("## Rollout strip (fig:openl): recorded frames above generated ones, same context and actions"),
-        _code("""
-            from paper_figs import fig_openl
-
-            data = common.try_load(fig_openl.load, RESULTS, PROFILE)
-            if data:
-                fig_openl.plot(data)
-                plt.show()
-            """),
+        _figure("fig_openl"),
     ]
 
 

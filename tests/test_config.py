@@ -134,3 +134,18 @@ def test_cli_config_show_and_error(capsys):
     assert "seq_len: 5" in capsys.readouterr().out
     assert main(["config", "show", "--profile", "smoke", "loader.seqlen=5"]) == 2
     assert "seq_len" in capsys.readouterr().err
+
+
+def test_provenance_names_the_code_a_run_started_from(monkeypatch):
+    """The commit is read once per process (the CLI reads it at start), so a run whose results are
+    written after a new commit still names the code it ran."""
+    from dreamer4 import config as C
+
+    C.code_version.cache_clear()
+    heads = iter(["a" * 40, "b" * 40])
+    monkeypatch.setattr(C, "_git", lambda *args: "" if args[0] == "status" else next(heads))
+    first = C.provenance()["git_commit"]
+    assert first == "a" * 40 and C.provenance()["git_commit"] == first
+    C.code_version.cache_clear()
+    assert C.provenance()["git_commit"] == "b" * 40
+    C.code_version.cache_clear()
