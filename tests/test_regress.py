@@ -195,7 +195,7 @@ def test_baseline_fvd_measures_each_seed_apart_and_writes_mean_and_std(tmp_path,
         assert result_path(seed_root, spec, PROFILE, row.id).is_file()
     assert [(s, o.parent) for s, o in calls] == [(k, tmp_path / "runs" / "regress" / f"seed{k}") for k in range(3)]
     # shared stages: the profile's seed, the main cascade's shared folder
-    assert probes == [(0, tmp_path / "runs" / "ablations" / "shared")] * 3
+    assert probes == [(0, tmp_path / "runs" / "shared")] * 3
     saved = json.loads(R.fvd_baseline_path(spec, PROFILE, tmp_path / "results").read_text())
     assert saved["mean"] == 102.0 and saved["provenance"]["git_commit"] is not None
     # resumable: a rerun measures nothing; the gate reads the file

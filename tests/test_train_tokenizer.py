@@ -129,3 +129,24 @@ def test_encode_caches_causal_latents(data_dir, tmp_path):
     np.testing.assert_allclose(encode_frames(tok, frames, chunk=5), full, rtol=1e-4, atol=1e-5)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["tokenizer"]["config_hash"] == info["config_hash"] and len(manifest["episodes"]) == 6
+
+
+def test_encode_cache_survives_a_moved_run_folder(data_dir, tmp_path, capsys):
+    """The cache is keyed by what the tokenizer is (config hash, step, checkpoint sha256), not where its
+    folder lives; a retrained tokenizer (another checkpoint) re-encodes everything."""
+    import shutil
+
+    from dreamer4.train.encode import encode_dataset
+
+    cfg = load_config("smoke", overrides=["train.steps=2"])
+    run, out = tmp_path / "run", tmp_path / "latents"
+    train_tokenizer(cfg, run_dir=run, data_dir=data_dir)
+    encode_dataset(cfg, run_dir=run, data_dir=data_dir, out=out)
+    shutil.move(run, tmp_path / "moved")
+    capsys.readouterr()
+    encode_dataset(cfg, run_dir=tmp_path / "moved", data_dir=data_dir, out=out)
+    assert "encode: 0 new frames" in capsys.readouterr().out
+    other = load_config("smoke", overrides=["train.steps=3"])
+    train_tokenizer(other, run_dir=tmp_path / "other", data_dir=data_dir)
+    encode_dataset(other, run_dir=tmp_path / "other", data_dir=data_dir, out=out)
+    assert "encode: 0 new frames" not in capsys.readouterr().out

@@ -368,14 +368,18 @@ def run_cascade(
     if missing:
         raise NotImplementedError("cannot run the cascade yet:\n  - " + "\n  - ".join(missing))
     _check_sections(stages, todo)
-    root = Path(work_dir) if work_dir is not None else todo[0].config.path(todo[0].config.runs_dir) / spec.experiment
+    runs = todo[0].config.path(todo[0].config.runs_dir)
+    root = Path(work_dir) if work_dir is not None else runs / spec.experiment
+    # One shared folder per profile: every spec (cascade, nfe) reuses the same tokenizer, latents, BC
+    # policy and FVD statistics — each stage names its outputs by the hash of what it depends on.
+    shared_dir = root / "shared" if work_dir is not None else runs / "shared"
     progress = Progress(label, len(todo), log)
     log(f"[{label}] {len(todo)} of {len(chosen)} rows to measure: {', '.join(r.id for r in todo)}")
 
     shared: dict = {"progress": progress}
     for stage in stages:
         progress(f"stage {stage.name}")
-        shared[stage.name] = stage.run(todo[0].config, shared, root / "shared")
+        shared[stage.name] = stage.run(todo[0].config, shared, shared_dir)
 
     for k, row in enumerate(todo):
         progress.start_row(row, f"{k + 1}/{len(todo)}")

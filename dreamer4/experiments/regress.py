@@ -25,7 +25,7 @@ Choices (why):
   seed in its own results root (`results/ablations/<profile>/seeds/seed<k>/`) and work folder
   (`runs/<profile>/regress/seed<k>/`), so the row's main result is never touched and a rerun skips
   the seeds already measured. By default the shared stages (data, tokenizer, BC policy, FVD
-  reference) keep the profile's seed and are the main cascade's own (`runs/<profile>/ablations/shared`,
+  reference) keep the profile's seed and are the main cascade's own (`runs/<profile>/shared`,
   trained there if missing): the spread is that of what one row's measure adds (dynamics init,
   training noise and batch timing under the time budget, generation draws), which is what a rerun of
   the row after a code change resamples. `reseed_shared=True` reseeds them too (each seed trains its
@@ -425,7 +425,7 @@ def baseline_fvd(profile: str, seeds: Iterable[int] = (0, 1, 2), spec_path: str 
     runs = cfg.path(cfg.runs_dir)
     stages = tuple(cascade.DEFAULT_STAGES if stages is None else stages)
     if not reseed_shared:
-        stages = _profile_seed_stages(stages, cfg.seed, runs / spec.experiment / "shared")
+        stages = _profile_seed_stages(stages, cfg.seed, runs / "shared")
     per_seed = []
     for k in seeds:
         root = results_dir(results_root, spec, profile) / "seeds" / f"seed{k}"
@@ -444,7 +444,7 @@ def baseline_fvd(profile: str, seeds: Iterable[int] = (0, 1, 2), spec_path: str 
     fvds = [s["fvd"] for s in per_seed]
     mean, std = statistics.mean(fvds), statistics.stdev(fvds)
     header = run_record(cfg)
-    shared_dir = spec_relpath(runs / spec.experiment / "shared")
+    shared_dir = spec_relpath(runs / "shared")
     baseline = {
         "baseline_format": BASELINE_FORMAT, "experiment": spec.experiment,
         "spec": {"path": spec_relpath(spec.path), "version": spec.version}, "profile": profile,

@@ -91,7 +91,10 @@ def encode_dataset(cfg: Config, run_dir: str | Path | None = None, data_dir: str
         torch.set_num_threads(cfg.train.threads)
     tok, tok_info = load_tokenizer(run_dir, cfg, device)
     ds = Dataset.open(data_dir if data_dir is not None else cfg.path(cfg.data_dir))
-    ident = {"tokenizer": tok_info, "dataset_identity_hash": ds.manifest.get("identity_hash"),
+    # The tokenizer is identified by what it is (config hash, step, checkpoint sha256), not where its
+    # folder lives, so a moved run keeps its cache.
+    tok_id = {k: v for k, v in tok_info.items() if k != "run_dir"}
+    ident = {"tokenizer": tok_id, "dataset_identity_hash": ds.manifest.get("identity_hash"),
              "shape": [tok.num_latents, tok.bottleneck_dim], "dtype": "float32", "precision": precision}
     manifest_path = out / "manifest.json"
     done: dict[str, int] = {}
@@ -99,6 +102,8 @@ def encode_dataset(cfg: Config, run_dir: str | Path | None = None, data_dir: str
         import json
 
         old = json.loads(manifest_path.read_text())
+        if isinstance(old.get("tokenizer"), dict):  # caches written before run_dir left the identity
+            old["tokenizer"] = {k: v for k, v in old["tokenizer"].items() if k != "run_dir"}
         if {k: old.get(k) for k in ident} == ident:
             done = old.get("episodes", {})
     t0, n_frames = time.perf_counter(), 0
