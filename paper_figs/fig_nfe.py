@@ -55,9 +55,9 @@ def plot(data: dict):
     ax.set_xlabel("Sampling steps K per frame")
     ns = sorted({n for c in data["curves"].values() for n in c["n"]})
     ax.set_ylabel("FVD (lower is better)")
-    ax.set_ylim(bottom=0)
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.45)  # headroom: the legend sits above the curves
     n_text = f"N = {ns[0]}" if len(ns) == 1 else f"N = {ns[0]}–{ns[-1]}"
-    legend = ax.legend(loc="upper right", title=f"{n_text} 16-frame chunks, profile {data['profile']}",
+    legend = ax.legend(loc="upper right", title=f"{n_text} 16-frame chunks, profile {data['profile']}; bands: bootstrap s.d.",
                        title_fontsize=6)
     legend.get_title().set_color("0.35")
     fig.tight_layout()
