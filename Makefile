@@ -1,6 +1,9 @@
 # Every target bootstraps .venv via `install`; outputs that are current are skipped by the tools.
 PY      := .venv/bin/python
 PROFILE ?= small
+# Extra dotted config overrides for the experiment targets, e.g. ARGS="optim.lr=0.001 loader.batch_size=8"
+# (pass the same ones to every target that reads those results: they change the config hashes).
+ARGS    ?=
 STAMP   := .venv/.installed
 
 .PHONY: install test bench regress regress-baseline world-model table-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv
@@ -38,30 +41,30 @@ regress-baseline: install
 # One world model end to end (docs/dynamics.md): data, tokenizer, latents, dynamics, then the
 # holdout checks (continuations vs copy-last-frame, long rollouts) → results/dynamics/$(PROFILE)/.
 world-model: install
-	$(PY) -m dreamer4 data collect --profile $(PROFILE)
-	$(PY) -m dreamer4 train tokenizer --profile $(PROFILE)
-	$(PY) -m dreamer4 encode --profile $(PROFILE)
-	$(PY) -m dreamer4 train dynamics --profile $(PROFILE)
-	$(PY) -m dreamer4 eval dynamics --profile $(PROFILE)
+	$(PY) -m dreamer4 data collect --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 train tokenizer --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 encode --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 train dynamics --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 eval dynamics --profile $(PROFILE) $(ARGS)
 
 # The design cascade (tab:ablations): resumable; finished rows are skipped.
 table-ablations: install
-	$(PY) -m dreamer4 cascade run --profile $(PROFILE)
-	$(PY) -m dreamer4 cascade table --profile $(PROFILE)
+	$(PY) -m dreamer4 cascade run --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 cascade table --profile $(PROFILE) $(ARGS)
 
 # fig:nfe: FVD vs sampling steps K, shortcut vs diffusion forcing (ablations/nfe.yaml) → results/nfe/.
 figure-nfe: install
-	$(PY) -m dreamer4 cascade run --spec ablations/nfe.yaml --profile $(PROFILE)
-	$(PY) -m paper_figs.fig_nfe --profile $(PROFILE)
+	$(PY) -m dreamer4 cascade run --spec ablations/nfe.yaml --profile $(PROFILE) $(ARGS)
+	$(PY) -m paper_figs.fig_nfe --profile $(PROFILE) $(ARGS)
 
 # Action generalization (fig:actgen).
 table-actgen: install
-	$(PY) -m dreamer4 actgen run --profile $(PROFILE)
-	$(PY) -m dreamer4 actgen table --profile $(PROFILE)
+	$(PY) -m dreamer4 actgen run --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 actgen table --profile $(PROFILE) $(ARGS)
 
 # The offline diamond challenge (tab:rl_success, tab:rl_timing).
 table-diamond: install
-	$(PY) -m dreamer4 diamond eval --profile $(PROFILE)
+	$(PY) -m dreamer4 diamond eval --profile $(PROFILE) $(ARGS)
 
 # Paper figures and tab:inference from result files only → results/figures/$(PROFILE)/ (docs/figures.md).
 # Every figure is attempted; one whose results are missing says which target makes them, and the
@@ -69,7 +72,7 @@ table-diamond: install
 FIGURES := fig_nfe fig_actgen fig_rl fig_rlabl fig_openl tab_inference
 
 figures: install
-	@status=0; for f in $(FIGURES); do $(PY) -m paper_figs.$$f --profile $(PROFILE) || status=1; done; exit $$status
+	@status=0; for f in $(FIGURES); do $(PY) -m paper_figs.$$f --profile $(PROFILE) $(ARGS) || status=1; done; exit $$status
 
 # Results notebooks, regenerated and executed headless → results/notebooks/{ablations,actgen,diamond}.ipynb.
 notebooks: install
