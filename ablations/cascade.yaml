@@ -51,6 +51,12 @@ profiles:
     # shared stages ≈ 36 min (data 3, tokenizer 20 = the profile's own budget, encode ≈ 10, BC + FVD
     # reference ≈ 3), then 13 rows × (120 s + ≈ 90 s of timing, FPS and FVD) ≈ 46 min: ≈ 83 min in all.
     train.time_budget_s: 120
+    # The training recipe these committed results were measured with (before the profile adopted
+    # lr 1e-3 / batch 8 / bootstrap_frac 0.25 for its 20-minute world model): kept so they stay
+    # current; a training setting, not a design step.
+    optim.lr: 0.0003
+    loader.batch_size: 16
+    objective.bootstrap_frac: null
 
 rows:
   - id: df

@@ -23,6 +23,12 @@ base:
 profiles:
   small:
     train.time_budget_s: 240  # same wall time per model as each cascade row
+    # The training recipe these committed results were measured with (before the profile adopted
+    # lr 1e-3 / batch 8 / bootstrap_frac 0.25 for its 20-minute world model): kept so they stay
+    # current; a training setting, not a design step.
+    optim.lr: 0.0003
+    loader.batch_size: 16
+    objective.bootstrap_frac: null
 
 sweep:
   key: sampling.steps

@@ -259,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(e)
     for flag in ("--tokenizer", "--dynamics", "--latents", "--data", "--out"):
         e.add_argument(flag, default=None)
-    e.add_argument("--windows", type=int, default=32, help="continuation windows (default: %(default)s)")
+    e.add_argument("--windows", type=int, default=128, help="continuation windows (default: %(default)s)")
     e.add_argument("--context", type=int, default=8, help="context frames (default: %(default)s)")
     e.add_argument("--horizon", type=int, default=16, help="continuation frames (default: %(default)s)")
     e.add_argument("--long-windows", type=int, default=8, help="long-rollout windows (default: %(default)s)")
@@ -301,7 +301,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from dreamer4.config import code_version
+    from dreamer4.records import code_version
 
     code_version()  # the code this run starts from (results written hours later still name it)
     try:

@@ -13,15 +13,11 @@ dirty flag, library versions, CPU/GPU, threads.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
-import functools
 import hashlib
 import json
-import os
-import platform
-import subprocess
-import sys
 import types
 import typing
 from dataclasses import dataclass, field
@@ -180,6 +176,10 @@ class DynamicsConfig:
 
     spatial_tokens: int = 32  # N_z: the tokenizer's N_b·D_b values per frame are reshaped to N_z tokens
     channels: int | None = None  # values per spatial token; None = N_b·D_b / N_z (checked when built)
+    # How the N_b latents become N_z tokens: "packed" = the flat reshape (the paper's; tokens have no
+    # grid position); "grid" = each token holds one block of the tokenizer's latent grid (needs a
+    # patch-grid latent layout) and space attention gets 2D RoPE on the block grid (docs/dynamics.md).
+    spatial_layout: Literal["packed", "grid"] = "packed"
     registers: int = 4  # S_r learned register tokens per frame (0 = the cascade rows before registers)
     action_tokens: int = 1  # S_a tokens per frame; every action component is encoded into all S_a
     agent_tokens: int = 0  # agent-token slot (agent phases); nothing else attends to it; 0 = no slot
@@ -619,26 +619,36 @@ def to_dict(cfg: Any) -> dict:
 EXECUTION_ONLY = {TrainConfig: ("parallel",)}
 # Fields added after results were stored, hashed only when set away from their default (which
 # reproduces the earlier behaviour exactly), so adding them left those results current.
-ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}}
+ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed"}}
+
+
+def canonical(d: dict, cls: type | None = None) -> dict:
+    """A config dict (of a `cls`, default `Config`) as it is hashed and compared: `EXECUTION_ONLY`
+    fields dropped, `ADDED_LATER` fields dropped where at their default. Works on the `config` a
+    result file stored before a field existed, so old and new results compare equal."""
+    cls = cls or Config
+    d, default = copy.deepcopy(d), cls()
+
+    def sections(target):
+        if cls is target:
+            return [d]
+        return [d[f.name] for f in dataclasses.fields(cls)
+                if isinstance(getattr(default, f.name), target) and isinstance(d.get(f.name), dict)]
+
+    for target, keys in EXECUTION_ONLY.items():
+        for sub in sections(target):
+            for k in keys:
+                sub.pop(k, None)
+    for target, defaults in ADDED_LATER.items():
+        for sub in sections(target):
+            for k, value in defaults.items():
+                if k in sub and sub[k] == value:
+                    sub.pop(k)
+    return d
 
 
 def _hashed(cfg: Any) -> dict:
-    d = to_dict(cfg)
-
-    def sections(cls):
-        return [d] if isinstance(cfg, cls) else [d[f.name] for f in dataclasses.fields(cfg)
-                                                 if isinstance(getattr(cfg, f.name), cls)]
-
-    for cls, keys in EXECUTION_ONLY.items():
-        for sub in sections(cls):
-            for k in keys:
-                sub.pop(k, None)
-    for cls, defaults in ADDED_LATER.items():
-        for sub in sections(cls):
-            for k, default in defaults.items():
-                if sub.get(k) == default:
-                    sub.pop(k, None)
-    return d
+    return canonical(to_dict(cfg), type(cfg))
 
 
 def config_hash(cfg: Any) -> str:
@@ -649,69 +659,3 @@ def config_hash(cfg: Any) -> str:
 
 def dump_yaml(cfg: Any) -> str:
     return yaml.safe_dump(json.loads(json.dumps(to_dict(cfg), default=list)), sort_keys=False)
-
-
-def _git(*args: str) -> str | None:
-    try:
-        out = subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() if out.returncode == 0 else None
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _version(module: str) -> str | None:
-    from importlib import metadata
-
-    try:
-        return metadata.version(module)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-@functools.lru_cache(maxsize=None)
-def code_version() -> tuple[str | None, bool | None]:
-    """(commit, dirty) of the checkout, read once per process: the CLI reads it at start, so a long
-    run records the code it started from, not whatever HEAD is when its results are written."""
-    status = _git("status", "--porcelain", "--untracked-files=no")
-    return _git("rev-parse", "HEAD"), (bool(status) if status is not None else None)
-
-
-def provenance(extra: dict | None = None) -> dict:
-    """Where a result came from: code version, libraries, machine."""
-    import torch
-
-    commit, dirty = code_version()
-    record = {
-        "git_commit": commit,
-        "git_dirty": dirty,
-        "python": sys.version.split()[0],
-        "versions": {
-            name: _version(name)
-            for name in ("torch", "numpy", "scipy", "crafter", "lpips", "dreamer4")
-        },
-        "machine": {
-            "platform": platform.platform(),
-            "cpu": _cpu_model(),
-            "cpu_count": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(),
-            "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        },
-    }
-    if extra:
-        record.update(extra)
-    return record
-
-
-def run_record(cfg: Config, **extra: Any) -> dict:
-    """Standard header of every result JSON: resolved config, its hash, provenance."""
-    return {"config": to_dict(cfg), "config_hash": config_hash(cfg), "provenance": provenance(extra)}

@@ -18,9 +18,14 @@ a velocity or a clean-latent estimate, as `ObjectiveConfig.prediction` says (the
 care which; `dreamer4.objectives` interprets it).
 
 Notable choices
-- Spatial slots get a learned position embedding: the latents carry no image grid, and the
+- Spatial slots get a learned position embedding: the paper's latents carry no image grid, and the
   transformer's RoPE gives grid-less tokens no spatial rotation, so without it space attention
   could not tell slots apart.
+- `spatial_layout: grid` (our tokenizer's latents sit on the patch grid): token j holds one block
+  of that grid (e.g. 2×2 latents) instead of N_b·D_b / N_z consecutive values of the flat reshape,
+  and space attention gets 2D RoPE on the block grid. In Crafter's player-centred view a move
+  shifts the whole frame by one tile; on the grid that is "read the neighbour", the same relative
+  offset for every token, while packed tokens straddle latents and rows (docs/dynamics.md).
 - Single images (`single_image` (B,) True, ~30% of a batch, DESIGN §5): such an item's T frames
   are run as B·T independent one-frame sequences (tokens reshaped (B, T) → (B·T, 1)), so they have
   no temporal context at all — equivalent to masking their attention across time, without
@@ -71,6 +76,23 @@ def resolve_channels(spatial_tokens: int, channels: int | None, latent_tokens: i
     return channels
 
 
+def spatial_blocks(spatial_tokens: int, latent_tokens: int, latent_grid: tuple[int, int] | None
+                   ) -> tuple[int, int]:
+    """`spatial_layout: grid`: the (rows, cols) block of the latent grid each spatial token holds —
+    N_b / N_z latents, as square as the grid allows (2 → 1×2, 4 → 2×2, 8 → 2×4)."""
+    if latent_grid is None:
+        raise ConfigError("dynamics.spatial_layout='grid' needs latents on the patch grid "
+                          "(tokenizer.latent_layout 'patch_grid' or 'patch_aligned'); it is 'free'")
+    gh, gw = latent_grid
+    if latent_tokens % spatial_tokens:
+        raise ConfigError(f"dynamics.spatial_layout='grid': spatial_tokens={spatial_tokens} must divide the "
+                          f"tokenizer's {latent_tokens} latents ({gh}×{gw} grid)")
+    n = latent_tokens // spatial_tokens
+    # Never empty: bh = gcd(n, gh) tiles the rows and then n / bh divides gw, as n divides gh·gw.
+    fits = [(bh, n // bh) for bh in range(1, n + 1) if n % bh == 0 and gh % bh == 0 and gw % (n // bh) == 0]
+    return min(fits, key=lambda b: (abs(b[0] - b[1]), b[0]))
+
+
 class DynamicsModel(nn.Module):
     """f_θ(z_τ, τ, d, a) → per-spatial-token prediction. Arguments = `DynamicsConfig` fields plus
     the tokenizer's bottleneck shape and K_max (`from_config` fills them from a `Config`)."""
@@ -87,6 +109,8 @@ class DynamicsModel(nn.Module):
         agent_tokens: int = 0,
         action_space: str = "crafter",
         transformer: TransformerConfig | None = None,
+        spatial_layout: str = "packed",
+        latent_grid: tuple[int, int] | None = None,
     ):
         super().__init__()
         transformer = transformer or TransformerConfig()
@@ -98,6 +122,12 @@ class DynamicsModel(nn.Module):
         self.latent_tokens, self.latent_dim, self.k_max = latent_tokens, latent_dim, k_max
         self.spatial_tokens = spatial_tokens
         self.channels = resolve_channels(spatial_tokens, channels, latent_tokens, latent_dim)
+        if spatial_layout not in ("packed", "grid"):
+            raise ConfigError(f"dynamics.spatial_layout={spatial_layout!r} must be 'packed' or 'grid'")
+        self.blocks = spatial_blocks(spatial_tokens, latent_tokens, latent_grid) if spatial_layout == "grid" else None
+        token_grid = None if self.blocks is None else (latent_grid[0] // self.blocks[0],
+                                                       latent_grid[1] // self.blocks[1])
+        self.latent_grid = latent_grid
         self.registers, self.action_tokens, self.agent_tokens = registers, action_tokens, agent_tokens
         self.space = get_action_space(action_space)
         D = self.width = transformer.width
@@ -107,15 +137,15 @@ class DynamicsModel(nn.Module):
         groups = [("action", action_tokens), ("shortcut", 1)]
         if registers:
             groups.append(("register", registers))
-        groups.append(("spatial", spatial_tokens))
-        world = [name for name, _ in groups]
+        groups.append(("spatial", spatial_tokens, token_grid))
+        world = [g[0] for g in groups]
         if agent_tokens:
             groups.append(("agent", agent_tokens))
         attend = {name: world for name in world}
         if agent_tokens:
             attend["agent"] = world + ["agent"]  # agents read everything; nothing reads agents
         self.layout = TokenLayout(groups, attend)
-        self._slices = {name: self.layout.slice(name) for name, _ in groups}
+        self._slices = {g[0]: self.layout.slice(g[0]) for g in groups}
 
         self.action_encoder = ActionEncoder(self.space, action_tokens, D)
         self.levels = int(math.log2(k_max)) + 1  # d ∈ {1, 1/2, …, 1/K_max}
@@ -133,10 +163,32 @@ class DynamicsModel(nn.Module):
         nn.init.zeros_(self.spatial_out.bias)
 
     @classmethod
-    def from_config(cls, cfg: Config) -> DynamicsModel:
+    def from_config(cls, cfg: Config, dynamics: DynamicsConfig | None = None) -> DynamicsModel:
+        """Built from `dynamics` (default `cfg.dynamics`) and the tokenizer's bottleneck in `cfg`."""
+        from dreamer4.tokenizer import latent_grid
+
+        dc = dynamics or cfg.dynamics
         return cls(latent_tokens=cfg.tokenizer.num_latents, latent_dim=cfg.tokenizer.bottleneck_dim,
-                   k_max=cfg.objective.k_max, **{f.name: getattr(cfg.dynamics, f.name)
-                                                 for f in dataclasses.fields(DynamicsConfig)})
+                   k_max=cfg.objective.k_max, latent_grid=latent_grid(cfg.tokenizer),
+                   **{f.name: getattr(dc, f.name) for f in dataclasses.fields(DynamicsConfig)})
+
+    def to_tokens(self, z: Tensor) -> Tensor:
+        """(B, T, N_b, D_b) → (B, T, N_z, C): the flat reshape, or grid blocks (module docstring)."""
+        B, T = z.shape[:2]
+        if self.blocks is None:
+            return z.reshape(B, T, self.spatial_tokens, self.channels)
+        (gh, gw), (bh, bw) = self.latent_grid, self.blocks
+        z = z.reshape(B, T, gh // bh, bh, gw // bw, bw, self.latent_dim).permute(0, 1, 2, 4, 3, 5, 6)
+        return z.reshape(B, T, self.spatial_tokens, self.channels)
+
+    def from_tokens(self, x: Tensor) -> Tensor:
+        """The inverse of `to_tokens`."""
+        B, T = x.shape[:2]
+        if self.blocks is None:
+            return x.reshape(B, T, self.latent_tokens, self.latent_dim)
+        (gh, gw), (bh, bw) = self.latent_grid, self.blocks
+        x = x.reshape(B, T, gh // bh, gw // bw, bh, bw, self.latent_dim).permute(0, 1, 2, 4, 3, 5, 6)
+        return x.reshape(B, T, self.latent_tokens, self.latent_dim)
 
     # ----------------------------------------------------------------------- indices
 
@@ -168,7 +220,7 @@ class DynamicsModel(nn.Module):
         if tau.shape != (B, T) or d.shape != (B, T):
             raise ValueError(f"tau {tuple(tau.shape)} and d {tuple(d.shape)} must be (B, T) = {(B, T)}")
         dtype = self.spatial_pos.dtype
-        spatial = self.spatial_in(z.reshape(B, T, self.spatial_tokens, self.channels).to(dtype)) + self.spatial_pos
+        spatial = self.spatial_in(self.to_tokens(z).to(dtype)) + self.spatial_pos
         sc = torch.cat((self.tau_embed(self.tau_index(tau)), self.d_embed(self.d_index(d))), dim=-1)
         parts = [self.action_encoder(action, action_mask, (B, T)).to(spatial.dtype),
                  self.shortcut_proj(sc)[:, :, None]]
@@ -188,8 +240,7 @@ class DynamicsModel(nn.Module):
 
     def readout(self, h: Tensor) -> DynamicsOutput:
         B, T = h.shape[:2]
-        pred = self.spatial_out(h[:, :, self._slices["spatial"]])  # (B, T, N_z, C)
-        pred = pred.reshape(B, T, self.latent_tokens, self.latent_dim)
+        pred = self.from_tokens(self.spatial_out(h[:, :, self._slices["spatial"]]))  # (B, T, N_b, D_b)
         agent = h[:, :, self._slices["agent"]] if self.agent_tokens else None
         return DynamicsOutput(pred, agent)
 

@@ -209,7 +209,6 @@ class InteractiveSampler:
         self._check_actions(actions, frames)
         if context is not None:
             batch_size = context.shape[0]
-        space = self.model.space
         device = next(self.model.parameters()).device
         self.reset(batch_size, context, context_action, context_mask, generator, device)
         action = self._fixed(actions, 0) if actions is not None else first_action

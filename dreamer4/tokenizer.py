@@ -56,6 +56,21 @@ def to_uint8(frames: torch.Tensor) -> torch.Tensor:
     return (frames.detach().float().clamp(0, 1) * 255.0).round().to(torch.uint8)
 
 
+def patch_grid(cfg: TokenizerConfig) -> tuple[int, int]:
+    """(rows, cols) of the patch grid of the padded frame."""
+    p = cfg.patch
+    ph = (cfg.image_height if cfg.image_height is not None else cfg.image_size) + cfg.pad[0]
+    pw = cfg.image_size + cfg.pad[1]
+    if ph % p or pw % p:
+        raise ValueError(f"patch={p} must divide the padded frame {ph}×{pw}")
+    return ph // p, pw // p
+
+
+def latent_grid(cfg: TokenizerConfig) -> tuple[int, int] | None:
+    """(rows, cols) of the latents when they sit on the patch grid (latent i = patch i), else None."""
+    return patch_grid(cfg) if cfg.latent_layout != "free" else None
+
+
 @dataclasses.dataclass
 class TokenizerCache:
     """Streaming state of `encode_step` / `decode_step` (each side has its own KV cache)."""
@@ -73,10 +88,7 @@ class Tokenizer(nn.Module):
         p = cfg.patch
         self.height = cfg.image_height if cfg.image_height is not None else cfg.image_size
         self.width = cfg.image_size
-        ph, pw = self.height + cfg.pad[0], self.width + cfg.pad[1]
-        if ph % p or pw % p:
-            raise ValueError(f"patch={p} must divide the padded frame {ph}×{pw}")
-        self.grid = (ph // p, pw // p)
+        self.grid = patch_grid(cfg)
         self.num_patches = self.grid[0] * self.grid[1]
         self.num_latents, self.bottleneck_dim = cfg.num_latents, cfg.bottleneck_dim
         patch_dim = p * p * 3
@@ -86,12 +98,12 @@ class Tokenizer(nn.Module):
         self.aligned = cfg.latent_layout == "patch_aligned"
         if cfg.latent_layout != "free" and N != P:
             raise ValueError(f"latent_layout={cfg.latent_layout!r} needs num_latents == patches ({P}), got {N}")
-        latent_grid = self.grid if cfg.latent_layout != "free" else None
+        grid = latent_grid(cfg)
         self.enc_layout = TokenLayout(
-            [("patches", P, self.grid), ("latents", N, latent_grid)],
+            [("patches", P, self.grid), ("latents", N, grid)],
             attend={"patches": ["patches"], "latents": ["patches", "latents"]})
         self.dec_layout = TokenLayout(
-            [("latents", N, latent_grid), ("readout", P, self.grid)],
+            [("latents", N, grid), ("readout", P, self.grid)],
             attend={"latents": ["latents"], "readout": ["readout", "latents"]})
 
         self.patch_embed = nn.Linear(patch_dim, De)

@@ -14,9 +14,8 @@ from dreamer4.config import (
     load_config,
     merge,
     parse_overrides,
-    provenance,
-    run_record,
 )
+from dreamer4.records import provenance, run_record
 
 
 @pytest.mark.parametrize("profile", PROFILES)
@@ -139,7 +138,7 @@ def test_cli_config_show_and_error(capsys):
 def test_provenance_names_the_code_a_run_started_from(monkeypatch):
     """The commit is read once per process (the CLI reads it at start), so a run whose results are
     written after a new commit still names the code it ran."""
-    from dreamer4 import config as C
+    from dreamer4 import records as C
 
     C.code_version.cache_clear()
     heads = iter(["a" * 40, "b" * 40])
@@ -149,3 +148,16 @@ def test_provenance_names_the_code_a_run_started_from(monkeypatch):
     C.code_version.cache_clear()
     assert C.provenance()["git_commit"] == "b" * 40
     C.code_version.cache_clear()
+
+
+def test_results_stored_before_a_field_existed_still_compare_equal():
+    """`canonical` drops fields added later (at their default) and execution-only ones, so a stored
+    config without `dynamics.spatial_layout` matches today's config; one set away from it does not."""
+    from dreamer4.config import canonical, load_config, to_dict
+
+    now = to_dict(load_config("small"))
+    stored = to_dict(load_config("small"))
+    del stored["dynamics"]["spatial_layout"], stored["train"]["parallel"]
+    assert canonical(stored) == canonical(now)
+    grid = to_dict(load_config("small", overrides=["dynamics.spatial_layout=grid"]))
+    assert canonical(grid)["dynamics"] != canonical(stored)["dynamics"]

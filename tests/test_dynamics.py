@@ -316,3 +316,61 @@ def test_train_dynamics_on_a_latent_cache(tmp_path):
         np.save(path, rng.uniform(-1, 1, (info.frames, 8, 8)).astype(np.float32))
     record = train_dynamics(cfg, tmp_path / "run", tmp_path / "latents", tmp_path / "data")
     assert record["steps"] == 4 and np.isfinite(record["final"]["holdout_loss"])
+
+
+def grid_model(spatial_tokens, latent_grid=(4, 4), **kw):
+    torch.manual_seed(0)
+    return DynamicsModel(latent_tokens=latent_grid[0] * latent_grid[1], latent_dim=2, k_max=64,
+                         spatial_tokens=spatial_tokens, registers=0, transformer=TINY, spatial_layout="grid",
+                         latent_grid=latent_grid, **kw).eval()
+
+
+def test_grid_layout_tokens_are_blocks_of_the_latent_grid():
+    """spatial_layout=grid: token j holds one block of the latent grid, row-major, and carries its
+    block-grid position (2D RoPE in space layers); packed tokens are the flat reshape."""
+    z = torch.arange(32.0).reshape(1, 1, 16, 2)  # a 4×4 latent grid, 2 values per latent
+    model = grid_model(4)
+    assert model.blocks == (2, 2) and model.layout.groups[-1].grid == (2, 2)
+    tokens = model.to_tokens(z)
+    assert torch.equal(tokens[0, 0, 1], z[0, 0, [2, 3, 6, 7]].reshape(-1))  # rows 0–1, columns 2–3
+    assert torch.equal(model.from_tokens(tokens), z)
+    assert grid_model(8).blocks == (1, 2) and grid_model(16).blocks == (1, 1)
+    packed = DynamicsModel(latent_tokens=16, latent_dim=2, k_max=64, spatial_tokens=4, registers=0, transformer=TINY)
+    assert torch.equal(packed.to_tokens(z)[0, 0, 1], z[0, 0, 4:8].reshape(-1))
+    assert packed.layout.groups[-1].grid is None
+
+
+def test_grid_tokens_know_their_place_without_learned_positions():
+    """With the learned slot embedding zeroed, packed tokens carry no position, so the model is
+    equivariant to permuting them; grid tokens carry their block's 2D RoPE position, so it is not."""
+    g = torch.Generator().manual_seed(0)
+    z = torch.rand(1, 1, 16, 2, generator=g) * 2 - 1
+    tau, d, a = torch.zeros(1, 1), torch.ones(1, 1), torch.zeros(1, 1, dtype=torch.long)
+    perm = torch.randperm(16, generator=g)
+    for layout, equivariant in (("packed", True), ("grid", False)):
+        model = grid_model(16) if layout == "grid" else DynamicsModel(
+            latent_tokens=16, latent_dim=2, k_max=64, spatial_tokens=16, registers=0, transformer=TINY).eval()
+        with torch.no_grad():
+            model.spatial_pos.zero_()
+            model.spatial_out.weight.normal_(0, 0.2)
+        ref = model(z, tau, d, a).pred
+        out = model(z[:, :, perm], tau, d, a).pred
+        assert torch.allclose(out, ref[:, :, perm], atol=1e-5) == equivariant, layout
+
+
+def test_grid_layout_needs_latents_on_a_grid():
+    with pytest.raises(ConfigError, match="spatial_layout='grid' needs latents on the patch grid"):
+        DynamicsModel(latent_tokens=16, latent_dim=2, k_max=64, spatial_tokens=4, transformer=TINY,
+                      spatial_layout="grid", latent_grid=None)
+    with pytest.raises(ConfigError, match="spatial_tokens=32 must divide the tokenizer's 16 latents"):
+        grid_model(32, channels=1)  # half a latent per token
+    cfg = load_config("small", overrides=["dynamics.spatial_layout=grid", "dynamics.spatial_tokens=25"])
+    assert DynamicsModel.from_config(cfg).blocks == (2, 2)  # the small tokenizer's 10×10 patch grid
+
+
+def test_spatial_layout_leaves_older_hashes_alone():
+    from dreamer4.config import config_hash
+
+    base = load_config("small")
+    assert config_hash(base) == config_hash(load_config("small", overrides=["dynamics.spatial_layout=packed"]))
+    assert config_hash(base) != config_hash(load_config("small", overrides=["dynamics.spatial_layout=grid"]))

@@ -110,7 +110,7 @@ def write_actgen(root: Path) -> None:
 def write_diamond(root: Path) -> None:
     """Every row of `ablations/diamond.yaml`: episodes that climb the milestone ladder with a
     per-agent probability per rung, summarised and tabulated by the harness's own functions."""
-    from dreamer4.config import run_record
+    from dreamer4.records import run_record
     from dreamer4.envs.tasks import MILESTONES
     from dreamer4.experiments import diamond as D
 

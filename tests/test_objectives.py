@@ -277,9 +277,10 @@ def test_tau_d_distribution_with_a_bootstrap_fraction():
 def test_bootstrap_fraction_leaves_older_hashes_alone():
     from dreamer4.config import ConfigError, config_hash, load_config
 
-    base = load_config("small")
-    assert config_hash(base) == config_hash(load_config("small", overrides=["objective.bootstrap_frac=null"]))
-    assert config_hash(base) != config_hash(load_config("small", overrides=["objective.bootstrap_frac=0.25"]))
+    base = load_config("gpu")  # a profile that keeps the paper's d draw
+    assert base.objective.bootstrap_frac is None
+    assert config_hash(base) == config_hash(load_config("gpu", overrides=["objective.bootstrap_frac=null"]))
+    assert config_hash(base) != config_hash(load_config("gpu", overrides=["objective.bootstrap_frac=0.25"]))
     with pytest.raises(ConfigError, match="bootstrap_frac=1.5"):
         load_config("small", overrides=["objective.bootstrap_frac=1.5"])
 

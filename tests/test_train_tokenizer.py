@@ -110,7 +110,7 @@ def test_resume_refuses_a_different_config(data_dir, tmp_path):
 def test_encode_caches_causal_latents(data_dir, tmp_path):
     from dreamer4.data.episodes import Dataset
     from dreamer4.train.dynamics import latent_file
-    from dreamer4.train.encode import encode_dataset, encode_frames, load_tokenizer
+    from dreamer4.train.encode import encode_frames, load_tokenizer
 
     run, out = tmp_path / "run", tmp_path / "latents"
     cfg = load_config("smoke", overrides=["train.steps=2"])

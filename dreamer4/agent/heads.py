@@ -211,9 +211,7 @@ class AgentModel(nn.Module):
     @classmethod
     def from_config(cls, cfg: Config) -> AgentModel:
         dc = agent_dynamics_config(cfg)
-        dyn = DynamicsModel(latent_tokens=cfg.tokenizer.num_latents, latent_dim=cfg.tokenizer.bottleneck_dim,
-                            k_max=cfg.objective.k_max,
-                            **{f.name: getattr(dc, f.name) for f in dataclasses.fields(DynamicsConfig)})
+        dyn = DynamicsModel.from_config(cfg, dc)
         return cls(dyn, AgentHeads(dyn.space, dyn.width, cfg.agent, len(task_names(dc.action_space))))
 
     @property

@@ -40,7 +40,8 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from dreamer4.config import Config, run_record
+from dreamer4.config import Config
+from dreamer4.records import run_record
 from dreamer4.envs.crafter import ACHIEVEMENTS, INVENTORY_ITEMS, CrafterEnv
 from dreamer4.data.episodes import (
     EPISODE_DIR,

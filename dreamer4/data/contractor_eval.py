@@ -29,7 +29,8 @@ import sys
 import time
 from pathlib import Path
 
-from dreamer4.config import Config, run_record
+from dreamer4.config import Config
+from dreamer4.records import run_record
 from dreamer4.data.contractor import ACHIEVEMENT, MILESTONES, Contractor
 from dreamer4.envs import tasks
 from dreamer4.envs.crafter import CrafterEnv

@@ -270,7 +270,8 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 
 def _run_record(cfg: Any, vcfg: VPTConfig, src: Path) -> dict:
-    from dreamer4.config import Config, provenance, run_record
+    from dreamer4.config import Config
+    from dreamer4.records import provenance, run_record
 
     if isinstance(cfg, Config):
         return run_record(cfg, command="data import-vpt", source=str(src))

@@ -431,7 +431,7 @@ def write_frames(path: str | Path, win: Windows, pixels: np.ndarray, cfg: Config
     (W, H) the recorded actions, `action[:, t]` produced frame t (fed only when `eval_actions`).
     `<row>.json`: what the arrays are, the windows, the row's config hash, provenance. Both atomic,
     the sidecar last (a reader checks the sidecar's config hash against the row's result file)."""
-    from dreamer4.config import provenance
+    from dreamer4.records import provenance
     from dreamer4.envs.crafter import ACTION_NAMES
 
     path = Path(path)

@@ -37,7 +37,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from dreamer4.config import REPO_ROOT, Config, run_record
+from dreamer4.config import REPO_ROOT, Config
+from dreamer4.records import run_record
 from dreamer4.experiments.spec import ResolvedRow, Spec, flatten, load_spec, resolve, select
 from dreamer4.io import atomic_write_json
 

@@ -54,7 +54,8 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 import yaml
 
-from dreamer4.config import Config, ConfigError, load_config, run_record, to_dict
+from dreamer4.config import Config, ConfigError, canonical, load_config, to_dict
+from dreamer4.records import run_record
 from dreamer4.envs.crafter import ACTION_NAMES, CrafterEnv
 from dreamer4.envs.tasks import MILESTONES, PROMPT_LADDER, PromptLadder, Rung, task_id
 from dreamer4.io import atomic_write_json, atomic_write_text
@@ -332,9 +333,12 @@ STAGE_SECTIONS = {
 EVAL_SECTIONS = ("env", "contractor", "diamond")
 
 
-def _sections(cfg: Config, names: Sequence[str]) -> dict:
-    d = json.loads(json.dumps(to_dict(cfg), default=list))
-    return {k: d[k] for k in names}
+def _sections(cfg: Config | dict, names: Sequence[str]) -> dict:
+    """The named sections of a config (or of a stored result's config dict), as compared: JSON
+    types, fields added since with their default value dropped (`config.canonical`)."""
+    d = json.loads(json.dumps(cfg if isinstance(cfg, dict) else to_dict(cfg), default=list))
+    d = canonical(d)
+    return {k: d.get(k) for k in names}
 
 
 def _check_current(results: Path, cfg: Config, sections: Sequence[str], what: str) -> bool:
@@ -342,9 +346,9 @@ def _check_current(results: Path, cfg: Config, sections: Sequence[str], what: st
     of another config is an error (never mix two configurations silently)."""
     if not results.is_file():
         return False
-    old = json.loads(results.read_text()).get("config", {})
+    old = _sections(json.loads(results.read_text()).get("config", {}), sections)
     ours = _sections(cfg, sections)
-    diff = [k for k in sections if old.get(k) != ours[k]]
+    diff = [k for k in sections if old[k] != ours[k]]
     if diff:
         raise ConfigError(f"{results} ({what}) was made with another config (sections {diff} differ); "
                           f"remove {results.parent} to retrain it, or point runs_dir elsewhere")
@@ -597,7 +601,7 @@ def _is_current(path: Path, spec: Spec, row: Row, cfg: Config, sha: str | None) 
     old = json.loads(path.read_text())
     secs = _eval_sections(row)
     return (old.get("spec_version") == spec.version and old.get("checkpoint_sha256") == sha
-            and {k: old.get("config", {}).get(k) for k in secs} == _sections(cfg, secs))
+            and _sections(old.get("config", {}), secs) == _sections(cfg, secs))
 
 
 def run(profile: str = "small", spec_path: str | Path = SPEC, overrides: Sequence[str] = (),

@@ -50,7 +50,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterable
 
-from dreamer4.config import REPO_ROOT, ConfigError, load_config, provenance, run_record, to_dict
+from dreamer4.config import REPO_ROOT, ConfigError, load_config, to_dict
+from dreamer4.records import provenance, run_record
 from dreamer4.experiments.cascade import (
     Measure,
     Stage,

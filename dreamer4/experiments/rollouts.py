@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamer4.config import Config, run_record
+from dreamer4.config import Config
+from dreamer4.records import run_record
 from dreamer4.io import atomic_write_json, atomic_write_text
 
 UNRELATED_FACTOR = 1.25
@@ -126,7 +127,7 @@ def bounded_error(mse: np.ndarray, unrelated: np.ndarray) -> dict:
 
 def evaluate_dynamics(cfg: Config, tokenizer_dir: Path | None = None, dynamics_dir: Path | None = None,
                       latents_dir: Path | None = None, data_dir: Path | None = None, out: Path | None = None,
-                      windows: int = 32, context: int = 8, horizon: int = 16, long_windows: int = 8,
+                      windows: int = 128, context: int = 8, horizon: int = 16, long_windows: int = 8,
                       long_frames: int = 128, batch: int = 16) -> dict:
     """Both checks (module docstring); writes `<out>/rollouts.{json,md}` and returns the record."""
     from dreamer4.data.episodes import Dataset

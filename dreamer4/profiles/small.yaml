@@ -1,6 +1,9 @@
 # small (default): a 2-core CPU; the whole cascade from a fresh clone in <= 90 minutes.
 collect: {episodes: 64, length: 1000, workers: 2}
-loader: {batch_size: 16, seq_len: 16, long_seq_len: 32, long_every: 10}
+# batch 8 at lr 1e-3 (and bootstrap_frac below): the recipe that learns within a 20-minute budget
+# (docs/dynamics.md "Quality"); lr 3e-4 / batch 16 left the dynamics near the data mean after 20 min.
+loader: {batch_size: 8, seq_len: 16, long_seq_len: 32, long_every: 10}
+optim: {lr: 0.001}
 # tokenizer (docs/tokenizer.md): Crafter draws a 9×9 grid of 7-pixel tiles from pixel 0, so patch 7
 # on frames padded to 70×70 makes each patch one tile; one latent per patch ("patch_aligned"), 100×8 =
 # 800 values per frame. Space + time layers (the efficient transformer), trained on 2-frame clips
@@ -29,6 +32,9 @@ dynamics:
   spatial_tokens: 32
   registers: 4
   transformer: {width: 128, depth: 6, heads: 4, kv_heads: 1, temporal_every: 2, temporal_mode: time, context: 16}
+# 25% of shortcut frames get the bootstrap term (Frans et al.), 75% the flow term: the paper's
+# d ~ 1/U{1, …, 64} gives the flow term to 1/7 of frames and learns too slowly on a CPU.
+objective: {bootstrap_frac: 0.25}
 sampling: {steps: 4, eval_rollouts: 4, eval_context: 4, eval_frames: 12}
 # agent (docs/agent.md): 2-core CPU. Acting costs ~40 ms per env frame (the tokenizer encoder
 # dominates), so the evaluation is 16 episodes × 500 steps per row (stock Crafter's episodes: 10000).

@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamer4.config import Config, ConfigError, run_record
+from dreamer4.config import Config, ConfigError
+from dreamer4.records import run_record
 from dreamer4.dynamics import DynamicsModel
 from dreamer4.objectives import dynamics_loss
 from dreamer4.sampling import InteractiveSampler

@@ -24,7 +24,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from dreamer4.config import Config, run_record
+from dreamer4.config import Config
+from dreamer4.records import run_record
 from dreamer4.metrics.perceptual import LPIPS
 from dreamer4.tokenizer import Tokenizer, to_uint8
 from dreamer4.train.distributed import is_main
