@@ -4,6 +4,8 @@ PROFILE ?= small
 # Extra dotted config overrides for the experiment targets, e.g. ARGS="optim.lr=0.001 loader.batch_size=8"
 # (pass the same ones to every target that reads those results: they change the config hashes).
 ARGS    ?=
+# The cascade spec of `make table-ablations` (ablations/cascade_long.yaml: 4× the training per row).
+SPEC    ?= ablations/cascade.yaml
 STAMP   := .venv/.installed
 
 .PHONY: install test bench regress regress-baseline world-model table-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv
@@ -49,8 +51,8 @@ world-model: install
 
 # The design cascade (tab:ablations): resumable; finished rows are skipped.
 table-ablations: install
-	$(PY) -m dreamer4 cascade run --profile $(PROFILE) $(ARGS)
-	$(PY) -m dreamer4 cascade table --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 cascade run --spec $(SPEC) --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 cascade table --spec $(SPEC) --profile $(PROFILE) $(ARGS)
 
 # fig:nfe: FVD vs sampling steps K, shortcut vs diffusion forcing (ablations/nfe.yaml) → results/nfe/.
 figure-nfe: install

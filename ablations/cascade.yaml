@@ -102,7 +102,7 @@ rows:
 
   - id: temporal_every
     name: + Long context every 4 layers
-    # The profile's interleave: 4 at small/gpu/paper; 2 at smoke, whose 2 layers cannot hold a
+    # The profile's interleave: 4 at gpu/paper; 2 at small (depth 6) and smoke, whose 2 layers cannot hold a
     # group of 4 (the transformer refuses temporal_every > depth).
     overrides:
       dynamics.transformer.temporal_every: {from: profile}

@@ -149,7 +149,7 @@ def test_operators_times_div_and_from(tmp_path):
     assert rows[0].config.dynamics.spatial_tokens == 8
     assert rows[0].config.dynamics.transformer.kv_heads == 4
     assert rows[1].config.dynamics.spatial_tokens == 32
-    assert rows[1].config.optim.lr == pytest.approx(1.5e-4)
+    assert rows[1].config.optim.lr == pytest.approx(load_config("small").optim.lr / 2)
     assert rows[2].config.dynamics.transformer.kv_heads == 1
     assert rows[1].diff["dynamics.spatial_tokens"] == (8, 32)
 
@@ -241,3 +241,39 @@ def test_spec_show_exits_nonzero_on_unknown_key_and_bad_value(tmp_path, capsys):
     assert main(["spec", "show", str(bad_value), "--profile", "smoke"]) == 2
     assert "objective.ramp" in capsys.readouterr().err
     assert main(["spec", "show", str(tmp_path / "missing.yaml")]) == 2
+
+
+def test_cascade_long_extends_the_cascade_with_longer_training_only():
+    """`extends`: the parent's rows, claims and paper numbers; `profiles` merged per key. So every
+    row of cascade_long differs from cascade's only in the training budget and recipe."""
+    long, base = load_spec(REPO_ROOT / "ablations" / "cascade_long.yaml"), load_spec(CASCADE)
+    assert long.experiment == "ablations_long" and [r.id for r in long.rows] == [r.id for r in base.rows]
+    assert long.claims == base.claims
+    recipe = {"train.time_budget_s", "optim.lr", "loader.batch_size", "objective.bootstrap_frac"}
+    for a, b in zip(resolve(long, "small"), resolve(base, "small")):
+        fa, fb = flatten(a.config), flatten(b.config)
+        assert {k for k in fa if fa[k] != fb[k]} == recipe, a.id
+        assert a.config.train.time_budget_s == 4 * b.config.train.time_budget_s
+    smoke_long, smoke = resolve(long, "smoke"), resolve(base, "smoke")
+    assert [r.config for r in smoke_long] == [r.config for r in smoke]  # no smoke section: unchanged
+
+
+def test_extends_errors_name_the_file(tmp_path):
+    write(tmp_path, "extends: spec.yaml\nversion: 1\n")
+    with pytest.raises(SpecError, match="extends itself"):
+        load_spec(tmp_path / "spec.yaml")
+    write(tmp_path, "extends: nowhere.yaml\n", name="child.yaml")
+    with pytest.raises(SpecError, match="nowhere.yaml' does not exist"):
+        load_spec(tmp_path / "child.yaml")
+
+
+def test_every_cascade_spec_shares_one_tokenizer():
+    """The shared tokenizer's config holds only what the tokenizer reads: the cascade's rows and
+    cascade_long's (another dynamics lr, batch and budget) all map to one tokenizer run."""
+    from dreamer4.config import config_hash
+    from dreamer4.experiments.measure import tokenizer_config
+
+    hashes = {config_hash(tokenizer_config(r.config))
+              for path in (CASCADE, REPO_ROOT / "ablations" / "cascade_long.yaml", NFE)
+              for r in resolve(load_spec(path), "small")}
+    assert len(hashes) == 1

@@ -54,7 +54,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dreamer4.config import Config, LoaderConfig, config_hash, load_config
+from dreamer4.config import Config, LoaderConfig, OptimConfig, config_hash, load_config
 from dreamer4.io import atomic_write_bytes
 from dreamer4.metrics.fvd import CLIP_LEN
 
@@ -154,9 +154,12 @@ def tokenizer_config(cfg: Config) -> Config:
     Every other section keeps its defaults. See the module docstring."""
     profile = load_config(cfg.profile)
     train = dataclasses.replace(cfg.train, steps=profile.train.steps, time_budget_s=profile.train.time_budget_s)
+    optim = cfg.optim
+    if cfg.tokenizer.lr is not None:  # the tokenizer trains at its own lr: optim.lr is the dynamics'
+        optim = dataclasses.replace(optim, lr=OptimConfig().lr)  # so a dynamics recipe keeps the tokenizer
     return Config(profile=cfg.profile, seed=cfg.seed, data_dir=cfg.data_dir, runs_dir=cfg.runs_dir, env=cfg.env,
                   contractor=cfg.contractor, collect=cfg.collect, loader=LoaderConfig(seed=cfg.loader.seed),
-                  tokenizer=cfg.tokenizer, optim=cfg.optim, train=train)
+                  tokenizer=cfg.tokenizer, optim=optim, train=train)
 
 
 def _current(results: Path, cfg_hash: str) -> dict | None:

@@ -45,7 +45,8 @@ METRICS = {"train_step_s": "lower", "fps": "higher", "fvd": "lower"}
 EXPECTATIONS = ("increase", "decrease", "no_increase", "no_decrease")
 OPERATORS = ("from", "times", "div")
 
-TOP_KEYS = ("version", "experiment", "description", "metrics", "base", "profiles", "rows", "sweep", "claims")
+TOP_KEYS = ("extends", "version", "experiment", "description", "metrics", "base", "profiles", "rows", "sweep",
+            "claims")
 ROW_KEYS = ("id", "name", "overrides", "paper", "note")
 SWEEP_KEYS = ("key", "values")
 CLAIM_KEYS = ("id", "claim", "checks")
@@ -270,15 +271,36 @@ def split_ref(ref: str) -> tuple[str, str | None]:
     return row, (at or None)
 
 
-def load_spec(path: str | Path) -> Spec:
-    """Read and strictly validate a spec file (profile-independent checks; see `resolve`)."""
-    path = Path(path)
+def _read_spec(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """A spec file's data with `extends: <file>` (relative to it) resolved: the parent's keys, then
+    this file's — each top-level key replaced whole, except `profiles`, merged per profile and key."""
     if not path.is_file():
         raise SpecError(f"spec file {str(path)!r} does not exist")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
         raise SpecError(f"spec file {str(path)!r} is not valid YAML: {e}") from None
+    if not isinstance(data, dict) or "extends" not in data:
+        return data
+    if path.resolve() in seen:
+        _fail(str(path), f"extends itself through {' → '.join(map(str, seen))}")
+    parent_path = path.parent / str(data.pop("extends"))
+    parent = _read_spec(parent_path, seen + (path.resolve(),))
+    if not isinstance(parent, dict):
+        _fail(str(path), f"extends {str(parent_path)!r}, which is not a spec mapping")
+    profiles = {name: dict(ov or {}) for name, ov in (parent.get("profiles") or {}).items()}
+    for name, ov in (data.get("profiles") or {}).items():
+        profiles[name] = {**profiles.get(name, {}), **(ov or {})}
+    merged = {**parent, **data}
+    if profiles:
+        merged["profiles"] = profiles
+    return merged
+
+
+def load_spec(path: str | Path) -> Spec:
+    """Read and strictly validate a spec file (profile-independent checks; see `resolve`)."""
+    path = Path(path)
+    data = _read_spec(path)
     where = str(path)
     _check_keys(data, TOP_KEYS, where, required=("version", "experiment", "metrics", "rows"))
     version = data["version"]
