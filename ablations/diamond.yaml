@@ -3,8 +3,9 @@
 # Declarative: rows name the agents and how each is trained; `dreamer4/experiments/diamond.py`
 # trains what is missing (dataset, tokenizer, world model, Phase 2 / Phase 3 runs), plays every
 # row on the same unseen worlds from pixels only, and writes results/diamond/<profile>/.
-# Overrides are dotted config keys applied on top of --profile: `base` for every row, then the
-# `from` row's overrides, then the row's own, then the command line's (rows are not cumulative).
+# Overrides are dotted config keys applied on top of --profile: `base` for every row, then
+# `profiles.<profile>`, then the `from` row's overrides, then the row's own, then the command line's
+# (rows are not cumulative).
 # Row ids name the result files (results/diamond/<profile>/<id>.json) and the claims' rows.
 # Bump `version` whenever the protocol changes (result files record it).
 version: 1
@@ -13,6 +14,10 @@ description: >-
   Offline diamond challenge on Crafter: behavioural cloning from scratch and on the world model, with
   and without task input, and imagination training (Dreamer 4), from pixels on unseen worlds.
 base: {}
+# Per-profile additions to `base` (evaluation settings; the trained agents do not read them).
+# small: the profile's 16 episodes are its quick default; the committed tables use 64.
+profiles:
+  small: {diamond.episodes: 64}
 rows:
   - id: random
     name: Random

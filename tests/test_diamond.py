@@ -51,6 +51,9 @@ def test_row_configs_compose_base_source_row_cli():
     assert (c.agent.world_model, c.agent.task_input, c.agent.relevant_frac, c.agent.head_hidden) == (False, "none", 1.0, 8)
     c = D.row_config(spec, spec.row("dreamer4"), "smoke")
     assert c.agent.world_model and c.agent.task_input == "onehot"
+    # `profiles.small` (evaluation settings) reaches every row and the shared base; smoke has none
+    small = [D.row_config(spec, r, "small") for r in (None, *spec.rows)]
+    assert {c.diamond.episodes for c in small} == {64} and D.row_config(spec, None, "smoke").diamond.episodes == 2
 
 
 def test_spec_errors_name_the_problem(tmp_path):
@@ -60,6 +63,9 @@ def test_spec_errors_name_the_problem(tmp_path):
         D.load_spec(bad)
     bad.write_text("version: 1\nrowz: []\n")
     with pytest.raises(ConfigError, match="rowz"):
+        D.load_spec(bad)
+    bad.write_text("version: 1\nprofiles: {smal: {diamond.episodes: 4}}\nrows: []\n")
+    with pytest.raises(ConfigError, match="profiles must map profile names"):
         D.load_spec(bad)
 
 

@@ -54,7 +54,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 import yaml
 
-from dreamer4.config import Config, ConfigError, canonical, load_config, to_dict
+from dreamer4.config import PROFILES, Config, ConfigError, canonical, load_config, to_dict
 from dreamer4.records import run_record
 from dreamer4.envs.crafter import ACTION_NAMES, CrafterEnv
 from dreamer4.envs.tasks import MILESTONES, PROMPT_LADDER, PromptLadder, Rung, task_id
@@ -79,7 +79,7 @@ _ID = re.compile(r"^[a-z][a-z0-9_]*$")
 def slug(name: str) -> str:
     """Identifier form of a name: 'WM+BC (notask)' → 'wm_bc_notask'."""
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
-TOP_KEYS = ("version", "experiment", "description", "base", "rows", "claims", "paper")
+TOP_KEYS = ("version", "experiment", "description", "base", "profiles", "rows", "claims", "paper")
 ROW_KEYS = ("id", "name", "kind", "paper", "overrides", "from")
 
 
@@ -101,6 +101,7 @@ class Spec:
     paper: dict
     version: int
     path: str
+    profiles: dict = dataclasses.field(default_factory=dict)  # {profile: overrides after `base`}
 
     def row(self, rid: str) -> Row:
         for r in self.rows:
@@ -152,8 +153,13 @@ def load_spec(path: str | Path = SPEC) -> Spec:
         bad = [m for m in c.get("milestones", []) if m not in MAPPED]
         if bad or not c.get("milestones"):
             raise ConfigError(f"{path}: claim {c.get('name')!r}: milestones must be mapped ones, got {bad}")
+    profiles = data.get("profiles") or {}
+    if not isinstance(profiles, dict) or set(profiles) - set(PROFILES):
+        raise ConfigError(f"{path}: profiles must map profile names ({', '.join(PROFILES)}) to overrides, "
+                          f"got {profiles!r}")
     return Spec(tuple(rows), _pairs(data.get("base"), f"{path} base"), tuple(data.get("claims") or ()),
-                paper, int(data.get("version", 0)), str(path))
+                paper, int(data.get("version", 0)), str(path),
+                {k: _pairs(v, f"{path} profiles.{k}") for k, v in profiles.items()})
 
 
 def _as_overrides(pairs: Sequence[tuple[str, Any]]) -> list[str]:
@@ -163,9 +169,10 @@ def _as_overrides(pairs: Sequence[tuple[str, Any]]) -> list[str]:
 
 def row_config(spec: Spec, row: Row | None, profile: str, overrides: Sequence[str] = (),
                files: Sequence[str | Path] = ()) -> Config:
-    """profile → `files` (--config) → spec `base` → `from` row's overrides → row's → command line.
-    `row=None`: the shared base config (data, tokenizer, world model, evaluation settings)."""
-    pairs = list(spec.base)
+    """profile → `files` (--config) → spec `base` → `profiles.<profile>` → `from` row's overrides →
+    row's → command line. `row=None`: the shared base config (data, tokenizer, world model,
+    evaluation settings)."""
+    pairs = list(spec.base) + list(spec.profiles.get(profile, ()))
     if row is not None and row.source is not None:
         pairs += list(spec.row(row.source).overrides)
     if row is not None:

@@ -36,8 +36,8 @@ dynamics:
 # d ~ 1/U{1, …, 64} gives the flow term to 1/7 of frames and learns too slowly on a CPU.
 objective: {bootstrap_frac: 0.25}
 sampling: {steps: 4, eval_rollouts: 4, eval_context: 4, eval_frames: 12}
-# agent (docs/agent.md): 2-core CPU. 64 episodes × 500 steps per row (stock Crafter's episodes: 10000),
-# 16 in lockstep: ≈ 1–2 minutes per learned row (the agents die after ≈ 180 steps on average).
+# agent (docs/agent.md): 2-core CPU; 16 episodes × 500 steps, 16 in lockstep (stock Crafter's episodes:
+# 10000). ablations/diamond.yaml raises the episodes for the committed tables (`profiles.small`).
 agent: {head_hidden: 256}
 imagine: {context: 4, horizon: 16, batch_size: 16}
-diamond: {episodes: 64, steps: 500, envs: 16}
+diamond: {episodes: 16, steps: 500, envs: 16}
