@@ -26,6 +26,7 @@ import torch
 
 from dreamer4.io import atomic_write_json
 from dreamer4.metrics.fvd import FVDStats, I3DFeatures, Precision, fvd_from_stats
+from dreamer4.records import cpu_model
 
 FVD_N = 32  # clips per set for the bf16 check (FVD at this N is biased, but both precisions share the bias)
 BF16_FVD_RTOL = 0.02
@@ -90,15 +91,10 @@ def test_speed_table_same_process(benchmark):
 
     benchmark.pedantic(run, rounds=1, iterations=1)
     out = {"rows": rows, "rounds": rounds, "clip": "16x64x64x3 uint8 -> preprocess -> 16x224x224x3",
-           "threads": torch.get_num_threads(), "torch": torch.__version__, "cpu": _cpu_model(),
+           "threads": torch.get_num_threads(), "torch": torch.__version__, "cpu": cpu_model(),
            "date": time.strftime("%Y-%m-%d")}
     atomic_write_json(os.path.join(os.path.dirname(__file__), "..", "results", "metrics", "i3d_speed.json"), out)
     assert all(r["clips_per_s"] > 0 for r in rows)
-
-
-def _cpu_model() -> str:
-    with open("/proc/cpuinfo") as f:
-        return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "unknown")
 
 
 def _crafter_clips(n: int, seed: int) -> np.ndarray:

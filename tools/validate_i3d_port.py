@@ -136,6 +136,7 @@ def main(jax_python: str, out_dir: Path, seed: int) -> dict:
     import torch
 
     from dreamer4.io import atomic_write_json, atomic_write_text
+    from dreamer4.records import cpu_model
     from dreamer4.metrics.i3d import I3D_EXTRACTOR_ID, WEIGHTS_SHA256, find_i3d_weights, load_i3d, preprocess
 
     float_clips, uint8_clips = make_inputs(seed)
@@ -180,7 +181,7 @@ def main(jax_python: str, out_dir: Path, seed: int) -> dict:
         "jax_env": jax_info,
         "torch_env": {"torch": torch.__version__, "numpy": np.__version__, "python": platform.python_version(),
                       "threads": torch.get_num_threads(), "seconds_per_clip": torch_s},
-        "machine": {"cpu": _cpu_model(), "platform": platform.platform()},
+        "machine": {"cpu": cpu_model(), "platform": platform.platform()},
         "seed": seed,
         "date": time.strftime("%Y-%m-%d"),
     }
@@ -188,16 +189,6 @@ def main(jax_python: str, out_dir: Path, seed: int) -> dict:
     atomic_write_json(out_dir / "i3d_port_validation.json", result)
     atomic_write_text(out_dir / "i3d_port_validation.md", _markdown(result))
     return result
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def _markdown(r: dict) -> str:
