@@ -177,7 +177,7 @@ def _diamond() -> list:
             not comparable in scale.
             """),
         _code("""
-            from dreamer4.experiments import diamond as D
+            from dreamer4.experiments import diamond_report as R
 
             loaded = common.try_load(common.diamond_records, PROFILE, RESULTS)
             if loaded:
@@ -193,7 +193,7 @@ def _diamond() -> list:
             if loaded:
                 cfg = common.diamond_config(PROFILE, first)
                 for which in ("success", "timing"):
-                    display(Markdown(to_markdown(D.build_table(spec, records, which, cfg))))
+                    display(Markdown(to_markdown(R.build_table(spec, records, which, cfg))))
             """),
         _md("## Claims of §4.1 on our numbers"),
         _code("""

@@ -12,6 +12,7 @@ import torch
 from dreamer4.config import ConfigError, load_config
 from dreamer4.envs.tasks import AGENT_TASKS, Rung
 from dreamer4.experiments import diamond as D
+from dreamer4.experiments import diamond_report as R
 
 TEX = Path("/work/shared/paper/dreamer4.tex")
 
@@ -136,14 +137,14 @@ def test_summary_and_claims_by_hand():
     assert lo < 0.75 < hi
     results = {"g": {"episodes_detail": good}, "b": {"episodes_detail": bad}}
     claim = {"name": "g > b", "kind": "success", "better": "g", "worse": "b", "milestones": ["log", "crafting_table"]}
-    out = D.check_claim(claim, results, 0.005)
+    out = R.check_claim(claim, results, 0.005)
     # per-episode fractions: good [1, .5, 1, 1] → .875; bad [0, .5, 0, .5] → .25
     assert out["better_value"] == 0.875 and out["worse_value"] == 0.25
     se = np.hypot(np.std([1, .5, 1, 1], ddof=1) / 2, np.std([0, .5, 0, .5], ddof=1) / 2)
     assert out["z"] == pytest.approx(0.625 / se) and out["verdict"] == "reproduced"
-    speed = D.check_claim(dict(claim, kind="speed", milestones=["log"]), results, 0.005)
+    speed = R.check_claim(dict(claim, kind="speed", milestones=["log"]), results, 0.005)
     assert speed["shared"][0]["better_steps"] == 18.0 and speed["shared"][0]["worse_steps"] == 60.0
-    assert D.check_claim(dict(claim, worse="missing"), results, 0.005)["verdict"] == "not evaluated"
+    assert R.check_claim(dict(claim, worse="missing"), results, 0.005)["verdict"] == "not evaluated"
     # a timing below min_success is omitted, as the paper's table does
     rare = D.summarize([ep(5, None)] + [ep(None, None)] * 300, 0.005)["milestones"]["log"]
     assert rare["mean_steps"] is None and rare["timing_omitted"]

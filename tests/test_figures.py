@@ -113,6 +113,7 @@ def write_diamond(root: Path) -> None:
     from dreamer4.records import run_record
     from dreamer4.envs.tasks import MILESTONES
     from dreamer4.experiments import diamond as D
+    from dreamer4.experiments import diamond_report as R
 
     spec = D.load_spec()
     more = ["diamond.episodes=40"]  # enough for intervals that say something in the figures
@@ -147,7 +148,7 @@ def write_diamond(root: Path) -> None:
                        "wall_s": 1.0, **D.summarize(episodes, d.min_success), "episodes_detail": episodes})
         atomic_write_json(out / f"{r.id}.json", record)
         results[r.id] = record
-    D.write_tables(spec, results, base, out)
+    R.write_tables(spec, results, base, out)
 
 
 @pytest.fixture(scope="module")

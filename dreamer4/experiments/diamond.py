@@ -9,6 +9,7 @@ results are current), plays every row on the same evaluation worlds and writes
     results/diamond/<profile>/success.{md,csv,tex}   the layout of tab:rl_success (items × agents)
     results/diamond/<profile>/timing.{md,csv,tex}    the layout of tab:rl_timing
     results/diamond/<profile>/claims.json, diamond.md  the paper's claims checked on our numbers
+(tables and claims: `dreamer4.experiments.diamond_report`)
 
 Protocol (as the paper's, scaled):
 - Worlds: `diamond.episodes` episodes on world seeds `diamond.seed + i` of the deterministic
@@ -58,16 +59,11 @@ from dreamer4.config import PROFILES, Config, ConfigError, canonical, load_confi
 from dreamer4.records import run_record
 from dreamer4.envs.crafter import ACTION_NAMES, CrafterEnv
 from dreamer4.envs.tasks import MILESTONES, PROMPT_LADDER, PromptLadder, Rung, task_id
-from dreamer4.io import atomic_write_json, atomic_write_text
-from dreamer4.report.tables import DASH, Table, tex_escape, to_csv, to_markdown
+from dreamer4.io import atomic_write_json
+from dreamer4.experiments.diamond_report import MAPPED, PAPER_NAMES, write_tables
 
 SPEC = Path(__file__).resolve().parents[2] / "ablations" / "diamond.yaml"
 ROW_KINDS = ("random", "contractor", "agent", "imagine")
-PAPER_NAMES = {"log": "Log", "planks": "Planks", "crafting_table": "Crafting table", "stick": "Stick",
-               "wooden_pickaxe": "Wooden pickaxe", "cobblestone": "Cobblestone", "stone_pickaxe": "Stone pickaxe",
-               "iron_ore": "Iron ore", "furnace": "Furnace", "iron_ingot": "Iron ingot",
-               "iron_pickaxe": "Iron pickaxe", "diamond": "Diamond"}
-MAPPED = {m.name: m.achievement for m in MILESTONES if m.mapped}
 
 
 # --------------------------------------------------------------------------- spec
@@ -76,9 +72,6 @@ MAPPED = {m.name: m.achievement for m in MILESTONES if m.mapped}
 _ID = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
-def slug(name: str) -> str:
-    """Identifier form of a name: 'WM+BC (notask)' → 'wm_bc_notask'."""
-    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
 TOP_KEYS = ("version", "experiment", "description", "base", "profiles", "rows", "claims", "paper")
 ROW_KEYS = ("id", "name", "kind", "paper", "overrides", "from")
 
@@ -453,129 +446,6 @@ def ensure_imagine(cfg: Config, row: Row, data_dir: Path, latents: Path, agent_c
     return run / "checkpoints" / "last.pt"
 
 
-# --------------------------------------------------------------------------- tables
-
-
-def _fmt(x: float | None, digits: int) -> str:
-    return DASH if x is None else f"{x:.{digits}f}"
-
-
-def build_table(spec: Spec, results: dict[str, dict], which: str, cfg: Config) -> Table:
-    """tab:rl_success (`which="success"`, %) or tab:rl_timing (`"timing"`, env steps) in the paper's
-    layout: items × agents, our rows first, then the paper's columns (labelled `paper:`)."""
-    ours = [r for r in spec.rows if r.id in results]
-    pcols = spec.paper.get("columns", [])
-    ptable = spec.paper.get(which) or {}
-    items = list(ptable) or [m.name for m in MILESTONES]
-    unit, punit = ("%", "%") if which == "success" else ("steps", "min")
-    header = ["Item"] + [f"{r.name} ({unit})" for r in ours] + [f"paper: {c} ({punit})" for c in pcols]
-    csv_header = ["item"] + [f"{r.id}_{which}" for r in ours] + [f"paper_{slug(c)}_{which}" for c in pcols]
-    cells, raw = [], []
-    for item in items:
-        line, line_raw = [PAPER_NAMES[item]], [item]
-        for r in ours:
-            m = results[r.id]["milestones"][item]
-            if not m["mapped"]:
-                line.append("n/a")
-                line_raw.append("n/a")
-                continue
-            v = 100 * m["success"] if which == "success" else m["mean_steps"]
-            line.append(_fmt(v, 1 if which == "success" else 0))
-            line_raw.append(v)
-        paper = ptable.get(item, [None] * len(pcols))
-        line += [_fmt(v, 1) for v in paper]
-        line_raw += list(paper)
-        cells.append(line)
-        raw.append(line_raw)
-    n = next(iter(results.values()))["protocol"]["episodes"] if results else 0
-    d = cfg.diamond
-    notes = [
-        f"Ours: Crafter ({cfg.env.domain}), profile {cfg.profile}, {n} episodes of ≤ {d.steps} env steps on unseen "
-        f"world seeds {d.seed}…{d.seed + n - 1}, from pixels; "
-        + ("success = milestone reached at least once." if which == "success" else
-           f"mean env steps to the milestone over successful episodes; {DASH} = below "
-           f"{100 * d.min_success:.1f}% success (as the paper)."),
-        "n/a: no Crafter counterpart (planks, stick, iron ingot; docs/tasks.md).",
-        "Paper (reference only, not comparable in scale): Minecraft, 1000 episodes of 60 minutes"
-        + ("." if which == "success" else "; minutes."),
-    ]
-    return Table(title=f"diamond {which} ({Path(spec.path).name} v{spec.version}), profile {cfg.profile}",
-                 header=header, rows=cells, csv_header=csv_header, csv_rows=raw, notes=notes)
-
-
-def to_latex(t: Table, label: str, ours: int) -> str:
-    """The paper's table style: rotated column heads, our columns | paper columns."""
-    rest = len(t.header) - 1 - ours
-    cols = "l|" + "c" * ours + ("|" + "c" * rest if rest else "")
-    out = [f"% {t.title} -- generated by `dreamer4 diamond eval` from result files; do not edit.",
-           r"\begin{table}[h!]", r"\centering", r"\newcommand{\rot}[1]{\hspace*{1ex}\rotatebox{70}{#1}}",
-           r"\begin{tabular}{" + cols + "}", r"\toprule",
-           " & ".join([tex_escape(t.header[0])] + [r"\rot{" + tex_escape(h) + "}" for h in t.header[1:]]) + r" \\",
-           r"\midrule"]
-    out += [" & ".join(tex_escape(c) for c in r) + r" \\" for r in t.rows]
-    out += [r"\bottomrule", r"\end{tabular}", r"\caption{" + tex_escape(" ".join(t.notes)) + "}",
-            r"\label{" + label + "}", r"\end{table}"]
-    return "\n".join(out) + "\n"
-
-
-# --------------------------------------------------------------------------- claims
-
-
-def _per_episode_fraction(result: dict, milestones: Sequence[str]) -> list[float]:
-    return [sum(e["milestones"][m] is not None for m in milestones) / len(milestones) for e in result["episodes_detail"]]
-
-
-def _mean_se(x: list[float]) -> tuple[float, float]:
-    n = len(x)
-    if n == 0:
-        return 0.0, float("inf")
-    var = statistics.variance(x) if n > 1 else 0.0
-    return statistics.fmean(x), math.sqrt(var / n)
-
-
-def _verdict(diff: float, se: float) -> tuple[str, float | None]:
-    if se == 0.0:
-        return ("reproduced" if diff > 0 else "contradicted" if diff < 0 else "inconclusive"), None
-    z = diff / se
-    return ("reproduced" if z > 2 else "contradicted" if z < -2 else "inconclusive"), z
-
-
-def check_claim(claim: dict, results: dict[str, dict], min_success: float) -> dict:
-    """One claim of the spec on our numbers (see the module docstring)."""
-    out = {"name": claim["name"], "kind": claim["kind"], "better": claim["better"], "worse": claim["worse"],
-           "milestones": list(claim["milestones"])}
-    if claim["better"] not in results or claim["worse"] not in results:
-        return {**out, "verdict": "not evaluated", "detail": "a row of the claim was not run"}
-    b, w = results[claim["better"]], results[claim["worse"]]
-    if claim["kind"] == "success":
-        (mb, sb), (mw, sw) = (_mean_se(_per_episode_fraction(r, claim["milestones"])) for r in (b, w))
-        detail = f"mean fraction of the milestones reached {mb:.3f} vs {mw:.3f}"
-        if mb == 0 and mw == 0:
-            return {**out, "verdict": "inconclusive", "z": None, "better_value": 0.0, "worse_value": 0.0,
-                    "detail": "neither row reached any of the milestones"}
-        verdict, z = _verdict(mb - mw, math.hypot(sb, sw))
-        return {**out, "verdict": verdict, "z": z, "better_value": mb, "worse_value": mw, "detail": detail}
-    shared, diff, var = [], 0.0, 0.0
-    for m in claim["milestones"]:
-        steps = {}
-        for key, r in (("b", b), ("w", w)):
-            eps = r["episodes_detail"]
-            hit = [e["milestones"][m] for e in eps if e["milestones"][m] is not None]
-            steps[key] = hit if hit and len(hit) / len(eps) >= min_success else None
-        if steps["b"] is None or steps["w"] is None:
-            continue
-        (mb, sb), (mw, sw) = _mean_se(steps["b"]), _mean_se(steps["w"])
-        shared.append({"milestone": m, "better_steps": mb, "worse_steps": mw})
-        diff += mw - mb
-        var += sb ** 2 + sw ** 2
-    if not shared:
-        return {**out, "verdict": "not testable", "z": None,
-                "detail": "no milestone reached often enough by both rows"}
-    verdict, z = _verdict(diff, math.sqrt(var))
-    return {**out, "verdict": verdict, "z": z, "shared": shared,
-            "detail": f"{diff / len(shared):+.1f} steps faster per shared milestone over {len(shared)} milestone(s)"}
-
-
 # --------------------------------------------------------------------------- the experiment
 
 
@@ -685,32 +555,6 @@ def run(profile: str = "small", spec_path: str | Path = SPEC, overrides: Sequenc
     report.update(wall_s=time.perf_counter() - t_start, evaluated=sorted(played),
                   reused=sorted(set(results) - set(played)))
     return report
-
-
-def write_tables(spec: Spec, results: dict[str, dict], cfg: Config, out: Path) -> dict:
-    """success.*, timing.*, claims.json and diamond.md from the per-row results."""
-    out = Path(out)
-    ours = sum(r.id in results for r in spec.rows)
-    labels = {"success": "tab:rl_success_ours", "timing": "tab:rl_timing_ours"}
-    paths = {}
-    for which in ("success", "timing"):
-        t = build_table(spec, results, which, cfg)
-        paths[which] = [atomic_write_text(out / f"{which}.md", to_markdown(t)),
-                        atomic_write_text(out / f"{which}.csv", to_csv(t)),
-                        atomic_write_text(out / f"{which}.tex", to_latex(t, labels[which], ours))]
-    claims = [check_claim(c, results, cfg.diamond.min_success) for c in spec.claims]
-    atomic_write_json(out / "claims.json", {"spec_version": spec.version, "profile": cfg.profile, "claims": claims})
-    md = [f"# Offline diamond challenge, profile {cfg.profile}", "",
-          "Generated by `dreamer4 diamond eval` (`dreamer4/experiments/diamond.py`) from the per-row result "
-          "files; do not edit by hand. Protocol: docs/agent.md.", "", "## Claims (paper §4.1)", "",
-          "| claim | verdict | detail |", "|---|---|---|"]
-    md += [f"| {c['name']} | **{c['verdict']}** | {c['detail']}"
-           + (f" (z = {c['z']:.2f})" if c.get("z") is not None else "") + " |" for c in claims]
-    md += ["", "Verdicts: z = difference / standard error over episodes; z > 2 reproduced, z < −2 "
-           "contradicted, otherwise inconclusive.", "", (out / "success.md").read_text(),
-           (out / "timing.md").read_text()]
-    paths["summary"] = atomic_write_text(out / "diamond.md", "\n".join(md))
-    return {"out": str(out), "claims": claims, "rows": [r.id for r in spec.rows if r.id in results]}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
