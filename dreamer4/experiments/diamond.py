@@ -9,7 +9,7 @@ results are current), plays every row on the same evaluation worlds and writes
     results/diamond/<profile>/success.{md,csv,tex}   the layout of tab:rl_success (items × agents)
     results/diamond/<profile>/timing.{md,csv,tex}    the layout of tab:rl_timing
     results/diamond/<profile>/claims.json, diamond.md  the paper's claims checked on our numbers
-(tables and claims: `dreamer4.experiments.diamond_report`)
+                                             (tables and claims: `dreamer4.experiments.diamond_report`)
 
 Protocol (as the paper's, scaled):
 - Worlds: `diamond.episodes` episodes on world seeds `diamond.seed + i` of the deterministic
