@@ -184,6 +184,10 @@ class DynamicsConfig:
     action_tokens: int = 1  # S_a tokens per frame; every action component is encoded into all S_a
     agent_tokens: int = 0  # agent-token slot (agent phases); nothing else attends to it; 0 = no slot
     action_space: Literal["crafter", "keyboard_mouse", "continuous7"] = "crafter"  # `dreamer4.actions`
+    # Not in the paper: the network predicts the residual from the least-squares estimate of the clean
+    # frame from its noised input and the previous frame's, so an untrained model is the best linear
+    # copy of the last frame (x-prediction only; `dreamer4.dynamics`, docs/dynamics.md).
+    context_skip: bool = False
     # Default: the final architecture (GQA, long context every 4 layers, time-factorized).
     transformer: TransformerConfig = field(default_factory=lambda: TransformerConfig(
         kv_heads=1, temporal_every=4, temporal_mode="time"))
@@ -225,6 +229,10 @@ class SamplingConfig:
     # would be 90% noise; the intent is slight corruption (DESIGN §6). Snapped to the K_max grid of
     # the discrete τ embedding (0.9 → 58/64 ≈ 0.906 at K_max = 64).
     context_signal: float = 0.9
+    # Not a sample: one pass per frame at τ = 0 conditioned on d_min, whose clean-latent estimate is
+    # the posterior mean E[z_t | context, action] (the flow term's target) — the MSE-optimal
+    # continuation, which PSNR rewards and copy-last-frame is judged against (docs/dynamics.md).
+    mean: bool = False
     eval_rollouts: int = 2  # holdout rollouts per evaluation during dynamics training
     eval_context: int = 4  # holdout context frames given to each rollout (≤ transformer context)
     eval_frames: int = 8  # frames generated per rollout
@@ -234,6 +242,8 @@ class SamplingConfig:
             raise ConfigError(f"sampling.steps={self.steps} must be ≥ 1")
         if not 0.0 <= self.context_signal <= 1.0:
             raise ConfigError(f"sampling.context_signal={self.context_signal} must lie in [0, 1] (1 = clean)")
+        if self.mean and self.steps != 1:
+            raise ConfigError(f"sampling.mean=true is one pass per frame; set sampling.steps=1 (got {self.steps})")
 
 
 @dataclass
@@ -619,7 +629,8 @@ def to_dict(cfg: Any) -> dict:
 EXECUTION_ONLY = {TrainConfig: ("parallel",)}
 # Fields added after results were stored, hashed only when set away from their default (which
 # reproduces the earlier behaviour exactly), so adding them left those results current.
-ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed"}}
+ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed", "context_skip": False},
+               SamplingConfig: {"mean": False}}
 
 
 def canonical(d: dict, cls: type | None = None) -> dict:

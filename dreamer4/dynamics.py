@@ -32,6 +32,12 @@ Notable choices
   needing a per-item mask in the transformer. Their action labels are dropped (the action that
   led to a frame is meaningless without the frame before it); so the model also learns the
   unconditional "no context, no action" case that starts a generation without context.
+- `context_skip` (not in the paper, off by default; x-prediction): the network predicts the residual
+  from the least-squares estimate of the clean frame from its own noised input and the previous
+  frame's (`skip_gains`, from the latents' second moments; EDM's c_skip with the previous frame
+  added). An untrained model is then the best linear copy of the last frame: at a clean previous
+  frame and τ = 0, copy-last-frame. A stream's first frame and single images have no previous
+  frame; when streaming, the last written frame's input is kept on the KV cache.
 - τ and d are taken as floats and must lie on the K_max grid (τ ∈ {0, 1/K_max, …, 1}, d = 1/k for
   k ∈ {1, 2, …, K_max}); anything else is an error that names the value.
 
@@ -111,6 +117,7 @@ class DynamicsModel(nn.Module):
         transformer: TransformerConfig | None = None,
         spatial_layout: str = "packed",
         latent_grid: tuple[int, int] | None = None,
+        context_skip: bool = False,
     ):
         super().__init__()
         transformer = transformer or TransformerConfig()
@@ -161,6 +168,10 @@ class DynamicsModel(nn.Module):
             nn.init.normal_(emb.weight, std=0.02)
         nn.init.zeros_(self.spatial_out.weight)  # start at a zero prediction (DiT-style zero init)
         nn.init.zeros_(self.spatial_out.bias)
+        self.context_skip = context_skip
+        if context_skip:  # second moments of the clean latents per channel (init_context_skip sets them)
+            self.register_buffer("skip_m2", torch.ones(latent_dim))
+            self.register_buffer("skip_m11", torch.ones(latent_dim))
 
     @classmethod
     def from_config(cls, cfg: Config, dynamics: DynamicsConfig | None = None) -> DynamicsModel:
@@ -168,6 +179,9 @@ class DynamicsModel(nn.Module):
         from dreamer4.tokenizer import latent_grid
 
         dc = dynamics or cfg.dynamics
+        if dc.context_skip and cfg.objective.prediction != "x":
+            raise ConfigError("dynamics.context_skip=true adds the previous frame to a clean-latent "
+                              f"prediction; it needs objective.prediction='x', got {cfg.objective.prediction!r}")
         return cls(latent_tokens=cfg.tokenizer.num_latents, latent_dim=cfg.tokenizer.bottleneck_dim,
                    k_max=cfg.objective.k_max, latent_grid=latent_grid(cfg.tokenizer),
                    **{f.name: getattr(dc, f.name) for f in dataclasses.fields(DynamicsConfig)})
@@ -256,6 +270,11 @@ class DynamicsModel(nn.Module):
         single_image (B,) bool: run those items without temporal context (module docstring).
         cache / write: stream the T frames after the cached ones (`dreamer4.nn.Transformer`).
         """
+        skip = self._context_skip(z, tau, single_image, cache, write) if self.context_skip else None
+        out = self._forward(z, tau, d, action, action_mask, single_image, agent, cache, write)
+        return out if skip is None else out._replace(pred=out.pred + skip.to(out.pred.dtype))
+
+    def _forward(self, z, tau, d, action, action_mask, single_image, agent, cache, write) -> DynamicsOutput:
         B, T = z.shape[:2]
         if single_image is not None:
             single_image = single_image.bool()
@@ -277,6 +296,50 @@ class DynamicsModel(nn.Module):
         img = x[single_image]  # (B_i, T, S, D) → (B_i·T, 1, S, D): every frame its own sequence
         h[single_image] = self.transformer(img.reshape(-1, 1, S, D), self.layout).reshape(img.shape)
         return self.readout(h)
+
+    # ----------------------------------------------------------------------- context skip
+
+    @torch.no_grad()
+    def init_context_skip(self, z: Tensor) -> None:
+        """Set the skip's second moments from clean training latents z (B, T, N_b, D_b), T ≥ 2."""
+        if not self.context_skip:
+            raise ValueError("init_context_skip: the model has no context skip (dynamics.context_skip=false)")
+        z = z.double()
+        self.skip_m2.copy_(z.square().mean(dim=(0, 1, 2)))
+        self.skip_m11.copy_((z[:, 1:] * z[:, :-1]).mean(dim=(0, 1, 2)))
+
+    def skip_gains(self, tau: Tensor, tau_prev: Tensor, has_prev: Tensor) -> tuple[Tensor, Tensor]:
+        """Gains (…, D_b) of the least-squares estimate of z_t from its input z̃_t = τ z_t + (1 − τ) ε
+        and the previous frame's z̃_{t−1} = τ′ z_{t−1} + (1 − τ′) ε′, for latents with second moments
+        m2 = E[z²], m11 = E[z_t z_{t−1}] per channel and unit Gaussian noise: w = Σ⁻¹ c with
+        Σ = [[τ² m2 + (1 − τ)², τ τ′ m11], [τ τ′ m11, τ′² m2 + (1 − τ′)²]], c = [τ m2, τ′ m11].
+        At τ = 1 it is (1, 0) (the clean input itself); where `has_prev` is False, τ′ = 0."""
+        m2, m11 = self.skip_m2.float(), self.skip_m11.float()
+        t, p = tau.float()[..., None], (tau_prev.float() * has_prev.float())[..., None]
+        a = t**2 * m2 + (1 - t) ** 2 + 1e-6
+        d = p**2 * m2 + (1 - p) ** 2 + 1e-6
+        b = t * p * m11
+        c1, c2 = t * m2, p * m11
+        det = a * d - b * b
+        return (d * c1 - b * c2) / det, (a * c2 - b * c1) / det
+
+    def _context_skip(self, z: Tensor, tau: Tensor, single_image: Tensor | None, cache: KVCache | None,
+                      write: bool) -> Tensor:
+        """w_cur ⊙ z̃_t + w_prev ⊙ z̃_{t−1} per frame (`skip_gains`). When streaming, the previous
+        frame of the first new one is the last frame written to `cache`, kept on it."""
+        B, T = z.shape[:2]
+        last = cache.last_input if cache is not None and cache.frames else None
+        prev_z = torch.cat((last[0] if last else z.new_zeros(B, 1, *z.shape[2:]), z[:, :-1]), dim=1)
+        prev_tau = torch.cat((last[1] if last else tau.new_zeros(B, 1), tau[:, :-1]), dim=1)
+        has_prev = torch.ones_like(tau, dtype=torch.bool)
+        if last is None:
+            has_prev[:, 0] = False
+        if single_image is not None:
+            has_prev &= ~single_image.bool()[:, None]
+        w_cur, w_prev = self.skip_gains(tau, prev_tau, has_prev)
+        if cache is not None and write:
+            cache.last_input = (z[:, -1:].detach(), tau[:, -1:].detach())
+        return w_cur[:, :, None] * z + w_prev[:, :, None] * prev_z
 
     # ----------------------------------------------------------------------- helpers
 

@@ -21,6 +21,9 @@ Notable choices
 - Context frames enter at step size d_min (τ_ctx on the K_max grid is on d_min's grid; any coarser
   d might not contain it). A diffusion-forcing model is always conditioned on d_min
   (`objectives.step_condition`), whatever K.
+- `sampling.mean` (K = 1, conditioned on d_min): the frame is the x-estimate from pure noise, the
+  posterior mean E[z_t | context, action] that the flow term regresses to — not a sample. For
+  PSNR-style continuation checks (the MSE-optimal prediction); blurry where the future is uncertain.
 - Generation without context works: the first frame is generated from an empty cache, with its
   action unlabeled unless `first_action` is given (the model learns that case from single images).
 - At most C − 1 context frames may be given: the window of C frames includes the frame being
@@ -111,8 +114,11 @@ class InteractiveSampler:
                                           objective.k_max)
         self.par = PARAMETERIZATIONS[objective.prediction]
         self.d = 1.0 / self.steps
-        self.d_cond = step_condition(objective, self.d)
         self.d_min = 1.0 / objective.k_max
+        self.mean = sampling.mean
+        if self.mean and self.steps != 1:
+            raise ValueError(f"sampling.mean is one pass per frame, got steps={self.steps}")
+        self.d_cond = self.d_min if self.mean else step_condition(objective, self.d)
         self.cache = None
         self.frames = 0  # frames in the stream so far (context + generated)
 

@@ -5,7 +5,7 @@ Input: `results/actgen/<profile>/<row>.json` for every row of `ablations/actgen.
 `make table-actgen` (`dreamer4.experiments.actgen`). Output: `<out>/<profile>/fig_actgen.{png,pdf}`.
 
 The relative score is the table's: rel = (m − m_none)/(m_all − m_none) on the panel's windows,
-with the paired-bootstrap 95% interval over windows (`actgen.relative_scores`, the protocol's
+with the paired-bootstrap 95% interval over windows (`actgen_report.relative_scores`, the protocol's
 `bootstrap`, `sigma`, `seed`). Where the gap m_all − m_none is not resolved (≤ sigma standard
 errors), our points are left out and the panel says so, as the table does. The paper's values
 (those its text states; the figure's are not in the source) are hollow markers / hatched bars.
@@ -33,8 +33,8 @@ def _share(x: float) -> str:
 
 
 def panel_scores(panel, records: dict, protocol: dict) -> dict:
-    """{metric: actgen.relative_scores(...)} over the panel's rows and evaluation domains."""
-    from dreamer4.experiments.actgen import relative_scores
+    """{metric: actgen_report.relative_scores(...)} over the panel's rows and evaluation domains."""
+    from dreamer4.experiments.actgen_report import relative_scores
 
     def per_window(rid: str, m: str) -> np.ndarray:
         d = records[rid]["metrics"]["domains"]

@@ -140,7 +140,7 @@ def _actgen() -> list:
             tokenizer ceiling (true latents decoded: the best a perfect dynamics model could score) below.
             """),
         _code("""
-            from dreamer4.experiments import actgen as A
+            from dreamer4.experiments.actgen_report import build_table
 
             spec, rows, records, protocol, why = common.actgen_records(PROFILE, RESULTS)
             print("ours, protocol (spec):", protocol)
@@ -156,7 +156,7 @@ def _actgen() -> list:
         _code("""
             from dreamer4.report.tables import to_markdown
 
-            display(Markdown(to_markdown(A.build_table(spec, PROFILE, rows, records, why))))
+            display(Markdown(to_markdown(build_table(spec, PROFILE, rows, records, why))))
             """),
         _md("## fig:actgen"),
         _figure("fig_actgen"),

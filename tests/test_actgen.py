@@ -14,21 +14,16 @@ from dreamer4.data.episodes import Episode, write_dataset
 from dreamer4.data.loader import SequenceLoader
 from dreamer4.experiments.actgen import (
     LABEL_KEYS,
-    NOT_RESOLVED,
     SPEC_PATH,
     TOTAL_HOURS,
-    build_table,
     current,
     label_stats,
     load_actgen_spec,
-    normalise,
-    relative_scores,
     resolve_actgen,
-    resolved,
     run_actgen,
     tokenizer_config,
-    write_tables,
 )
+from dreamer4.experiments.actgen_report import NOT_RESOLVED, build_table, normalise, relative_scores, resolved, write_tables
 from dreamer4.experiments.spec import SpecError, config_diff
 
 AMOUNT = ("actions_0h", "actions_10h", "actions_100h", "actions_1000h", "actions_all")

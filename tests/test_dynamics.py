@@ -374,3 +374,54 @@ def test_spatial_layout_leaves_older_hashes_alone():
     base = load_config("small")
     assert config_hash(base) == config_hash(load_config("small", overrides=["dynamics.spatial_layout=packed"]))
     assert config_hash(base) != config_hash(load_config("small", overrides=["dynamics.spatial_layout=grid"]))
+
+
+def _lstsq_gains(t, p, m2, m11):
+    """The skip's gains by a direct 2×2 least-squares solve (one channel)."""
+    if p is None:
+        return t * m2 / (t * t * m2 + (1 - t) ** 2), 0.0
+    sigma = torch.tensor([[t * t * m2 + (1 - t) ** 2, t * p * m11], [t * p * m11, p * p * m2 + (1 - p) ** 2]],
+                         dtype=torch.float64)
+    return torch.linalg.solve(sigma, torch.tensor([t * m2, p * m11], dtype=torch.float64)).tolist()
+
+
+def test_context_skip_is_the_least_squares_estimate_from_both_frames():
+    model = tiny(context_skip=True)
+    g = torch.Generator().manual_seed(1)
+    clean = torch.rand(4, 6, NB, DB, generator=g) * 2 - 1
+    model.init_context_skip(clean)
+    c = clean.double()
+    torch.testing.assert_close(model.skip_m2.double(), c.square().mean((0, 1, 2)))
+    torch.testing.assert_close(model.skip_m11.double(), (c[:, 1:] * c[:, :-1]).mean((0, 1, 2)))
+    z, tau, d, a, m = inputs(B=3, T=4)
+    with torch.no_grad():
+        model.spatial_out.weight.zero_()  # network part = 0: the prediction is the skip alone
+    pred = model(z, tau, d, a, m).pred.double()
+    m2, m11 = model.skip_m2.tolist(), model.skip_m11.tolist()
+    for b, t, ch in ((0, 0, 0), (1, 2, 3), (2, 3, 7), (0, 1, 5)):
+        wc, wp = _lstsq_gains(float(tau[b, t]), float(tau[b, t - 1]) if t else None, m2[ch], m11[ch])
+        want = wc * z[b, t, :, ch].double() + (wp * z[b, t - 1, :, ch].double() if t else 0.0)
+        torch.testing.assert_close(pred[b, t, :, ch], want, rtol=1e-4, atol=1e-5)
+    # single images: their own frame only
+    single = torch.tensor([False, True, False])
+    out = model(z, tau, d, a, m, single_image=single).pred.double()
+    wc, _ = _lstsq_gains(float(tau[1, 2]), None, m2[0], m11[0])
+    torch.testing.assert_close(out[1, 2, :, 0], wc * z[1, 2, :, 0].double(), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out[[0, 2]], pred[[0, 2]])
+    # clean input → itself; pure noise after a clean frame → the previous frame times m11/m2
+    ones = torch.ones(1, 2)
+    torch.testing.assert_close(model(z[:1, :2], ones, d[:1, :2], a[:1, :2]).pred, z[:1, :2])
+    tau2 = torch.tensor([[1.0, 0.0]])
+    got = model(z[:1, :2], tau2, d[:1, :2], a[:1, :2]).pred[0, 1]
+    torch.testing.assert_close(got, (model.skip_m11 / model.skip_m2).float() * z[0, 0], rtol=1e-4, atol=1e-5)
+
+
+def test_context_skip_needs_x_prediction_and_leaves_older_hashes_alone():
+    from dreamer4.config import config_hash
+
+    with pytest.raises(ConfigError, match="needs objective.prediction='x', got 'v'"):
+        DynamicsModel.from_config(load_config("small", overrides=["dynamics.context_skip=true",
+                                                                  "objective.prediction=v"]))
+    base = load_config("small")
+    assert config_hash(base) == config_hash(load_config("small", overrides=["dynamics.context_skip=false"]))
+    assert config_hash(base) != config_hash(load_config("small", overrides=["dynamics.context_skip=true"]))

@@ -1,7 +1,7 @@
 """Figure scripts and results notebooks on small synthetic result files.
 
 The result files are written by the experiment modules' own writers (`cascade.make_record`,
-`actgen._summarise` / `write_frames` / `measured_protocol`, `diamond.summarize` / `write_tables`)
+`windows.summarise`, `actgen.write_frames` / `measured_protocol`, `diamond.summarize` / `write_tables`)
 at the smoke profile, in the exact layout a real run leaves, so the figures' loaders (current
 results only) and plots run end to end without training anything. Checked: every script writes
 PNG + PDF, a missing or stale input exits 2 naming the command that makes it, a notebook executes
@@ -69,6 +69,7 @@ def write_actgen(root: Path) -> None:
     generations are the recorded frames plus noise that shrinks with its labels (resolved gaps)."""
     from dreamer4.experiments import actgen as A
     from dreamer4.experiments.cascade import make_record, result_path
+    from dreamer4.experiments.windows import Windows, summarise
 
     spec = A.load_actgen_spec()
     protocol = spec.protocol_at(PROFILE)
@@ -79,17 +80,17 @@ def write_actgen(root: Path) -> None:
     domain = ["overworld"] * n + ["nether"] * n
     image = np.stack([_scene(rng, C + H) for _ in domain])
     if_nether = np.array([d == "nether" for d in domain])[:, None, None, None, None]
-    win = A.Windows(context=C, horizon=H, domain=domain, ids=[f"{d}_ep{i % n}.npz@{3 * i}" for i, d in enumerate(domain)],
+    win = Windows(context=C, horizon=H, domain=domain, ids=[f"{d}_ep{i % n}.npz@{3 * i}" for i, d in enumerate(domain)],
                     z=np.zeros((len(domain), C + H, 1, 1), np.float32), image=image,
                     action=rng.integers(0, 17, (len(domain), C + H)), mask=np.ones((len(domain), C + H), bool))
     noise = {"actions_0h": 60, "actions_10h": 40, "actions_100h": 30, "actions_1000h": 24, "actions_all": 20,
              "overworld_only": 22}
     base = rng.normal(0, 1, image[:, C:].shape)
-    ceiling = {d: v for d, v in A._summarise([image[:, C:]], win).items()}
+    ceiling = {d: v for d, v in summarise([image[:, C:]], win).items()}
     for row in rows:
         sigma = noise[row.id] + (12 * if_nether if row.id == "overworld_only" else 0)
         pixels = np.clip(image[:, C:] + sigma * base, 0, 255).astype(np.uint8)
-        domains = A._summarise([pixels], win)
+        domains = summarise([pixels], win)
         labelled = 0 if row.id == "actions_0h" else {"actions_10h": 1, "actions_100h": 1, "actions_1000h": 4}.get(row.id, 9)
         labels = {"frac_nominal": row.config.loader.action_label_frac,
                   "domains_nominal": list(row.config.loader.action_label_domains or ("overworld", "nether")),

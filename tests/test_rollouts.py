@@ -62,7 +62,7 @@ def pipeline(tmp_path_factory):
 
 def test_evaluate_dynamics_end_to_end(pipeline):
     from dreamer4.data.episodes import Dataset
-    from dreamer4.experiments.actgen import holdout_windows
+    from dreamer4.experiments.windows import holdout_windows
     from dreamer4.experiments.rollouts import evaluate_dynamics
     from dreamer4.metrics.image import psnr
 

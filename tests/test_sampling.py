@@ -5,27 +5,28 @@ import dataclasses
 import pytest
 import torch
 
-from dreamer4.config import ObjectiveConfig, SamplingConfig, TransformerConfig
+from dreamer4.config import ConfigError, ObjectiveConfig, SamplingConfig, TransformerConfig
 from dreamer4.dynamics import DynamicsModel
 from dreamer4.sampling import InteractiveSampler, snap_signal
 
 NB, DB = 8, 8
 
 
-def tiny(mode="time", every=2, context=4, space="crafter", seed=0):
+def tiny(mode="time", every=2, context=4, space="crafter", seed=0, context_skip=False):
     torch.manual_seed(seed)
     tc = TransformerConfig(width=32, depth=2, heads=2, kv_heads=1, temporal_every=every, temporal_mode=mode,
                            context=context)
     model = DynamicsModel(latent_tokens=NB, latent_dim=DB, k_max=64, spatial_tokens=4, registers=1,
-                          action_space=space, transformer=tc).eval()
+                          action_space=space, transformer=tc, context_skip=context_skip).eval()
     with torch.no_grad():  # random, non-trivial weights (the head is zero-initialised)
         for p in model.parameters():
             p.normal_(0, 0.3)
     return model
 
 
-def sampler(model, steps=4, **objective):
-    return InteractiveSampler(model, dataclasses.replace(ObjectiveConfig(), **objective), SamplingConfig(steps=steps))
+def sampler(model, steps=4, mean=False, **objective):
+    return InteractiveSampler(model, dataclasses.replace(ObjectiveConfig(), **objective),
+                              SamplingConfig(steps=steps, mean=mean))
 
 
 class PassCounter:
@@ -77,10 +78,26 @@ def test_signal_levels_and_step_sizes_fed_to_the_model():
     assert [float(d) for _, d in count.inputs] == [1 / 64] * 5
 
 
-@pytest.mark.parametrize("mode,every", [("dense", 1), ("time", 2), ("dense", 2)])
 @pytest.mark.parametrize("prediction", ["x", "v"])
-def test_cached_generation_equals_uncached(mode, every, prediction):
-    model = tiny(mode, every, context=4)
+def test_mean_prediction_is_one_pass_at_d_min_returning_the_clean_estimate(prediction):
+    model = tiny()
+    count = PassCounter(model)
+    s = sampler(model, 1, mean=True, prediction=prediction)
+    out = s.generate(1, generator=gen(2))["z"]
+    assert [(float(t), float(d)) for t, d in count.inputs] == [(0.0, 1 / 64), (58 / 64, 1 / 64)]
+    noise = torch.randn(1, 1, NB, DB, generator=gen(2))  # the sampler's first draw
+    pred = model(noise, torch.zeros(1, 1), torch.full((1, 1), 1 / 64)).pred
+    want = pred if prediction == "x" else noise + pred  # ẑ1 = z0 + v̂ at τ = 0
+    torch.testing.assert_close(out, want)
+    with pytest.raises(ConfigError, match="sampling.mean=true is one pass per frame; set sampling.steps=1"):
+        SamplingConfig(steps=4, mean=True)
+
+
+@pytest.mark.parametrize("mode,every,skip", [("dense", 1, False), ("time", 2, False), ("dense", 2, False),
+                                             ("time", 2, True)])
+@pytest.mark.parametrize("prediction", ["x", "v"])
+def test_cached_generation_equals_uncached(mode, every, skip, prediction):
+    model = tiny(mode, every, context=4, context_skip=skip)
     s = sampler(model, 2, prediction=prediction)
     ctx = torch.rand(1, 3, NB, DB) * 2 - 1
     ctx_a = torch.tensor([[0, 5, 16]])

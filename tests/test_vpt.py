@@ -10,17 +10,18 @@ import numpy as np
 import pytest
 
 from dreamer4.data import vpt
+from dreamer4.data import vpt_frames as vf
 from dreamer4.data import vpt_import as vi
 from dreamer4.data.episodes import Dataset, DatasetError, read_episode, sha256_file
 from dreamer4.data.vpt import (
     KEYS,
     MOUSE_CLASSES,
     NULL_MOUSE,
-    PAPER_LAYOUT,
     RecordingError,
     VPTConfig,
     VPT_TASKS,
 )
+from dreamer4.data.vpt_frames import PAPER_LAYOUT
 
 H, W = 36, 64  # tiny "native" recordings (16:9)
 
@@ -180,11 +181,11 @@ def test_paper_frame_layout_and_profile():
     lay = PAPER_LAYOUT
     assert lay.padded == (384, 640) and lay.grid == (24, 40) and lay.patch_tokens == 960
     assert (lay.spatial_tokens, lay.channels) == (256, 32) and lay.patch_dim == 768
-    patches = vpt.patchify(vpt.pad_frames(np.zeros((1, 360, 640, 3), np.uint8), lay.pad), lay.patch)
+    patches = vf.patchify(vf.pad_frames(np.zeros((1, 360, 640, 3), np.uint8), lay.pad), lay.patch)
     assert patches.shape == (1, 960, 768)
-    assert vpt.layout_of(load_config("paper")) == PAPER_LAYOUT
+    assert vf.layout_of(load_config("paper")) == PAPER_LAYOUT
     with pytest.raises(ValueError, match="not divisible"):
-        vpt.FrameLayout(360, 640, (24, 0), 16, 512, 16, 300)
+        vf.FrameLayout(360, 640, (24, 0), 16, 512, 16, 300)
 
 
 def test_patchify_matches_tokenizer():
@@ -197,26 +198,26 @@ def test_patchify_matches_tokenizer():
     cfg = TokenizerConfig(image_size=W, image_height=H, pad=(12, 0), patch=16, num_latents=4,
                           bottleneck_dim=2, encoder=small, decoder=small)
     frames = np.random.default_rng(0).integers(0, 256, (2, H, W, 3), dtype=np.uint8)
-    ours = vpt.patchify(vpt.pad_frames(frames, (12, 0)), 16).astype(np.float32) / 255 * 2 - 1
+    ours = vf.patchify(vf.pad_frames(frames, (12, 0)), 16).astype(np.float32) / 255 * 2 - 1
     theirs = Tokenizer(cfg).patchify(torch.from_numpy(frames[None]).float() / 255)[0].numpy()
     np.testing.assert_allclose(ours, theirs, atol=1e-6)
 
 
 def test_decode_frames_colour_code_and_cursor(tmp_path):
     write_mp4(tmp_path / "v.mp4", 12)
-    info = vpt.probe_video(tmp_path / "v.mp4")
+    info = vf.probe_video(tmp_path / "v.mp4")
     assert (info.frames, info.height, info.width, info.fps) == (12, H, W, 20.0)
-    frames = list(vpt.iter_frames(tmp_path / "v.mp4", 12, (H, W)))
+    frames = list(vf.iter_frames(tmp_path / "v.mp4", 12, (H, W)))
     for i, f in enumerate(frames):
         assert np.abs(f.reshape(-1, 3).mean(0) - colour(i)).max() < 6, i  # RGB order, right frame
     cursors = [None] * 12
     cursors[3] = (100.0, 40.0)  # 720-high GUI space → (5, 2) at 36 px
-    drawn = list(vpt.iter_frames(tmp_path / "v.mp4", 12, (H, W), cursors))
+    drawn = list(vf.iter_frames(tmp_path / "v.mp4", 12, (H, W), cursors))
     diff = np.abs(drawn[3].astype(int) - frames[3]).sum(-1) > 60
     ys, xs = np.nonzero(diff)
     assert diff.any() and ys.min() == 2 and xs.min() == 5
     assert all(np.array_equal(drawn[i], frames[i]) for i in range(12) if i != 3)
-    small = list(vpt.iter_frames(tmp_path / "v.mp4", 2, (H // 2, W // 2)))
+    small = list(vf.iter_frames(tmp_path / "v.mp4", 2, (H // 2, W // 2)))
     assert small[1].shape == (H // 2, W // 2, 3) and np.abs(small[1].mean((0, 1)) - colour(1)).max() < 6
 
 
@@ -224,13 +225,13 @@ def test_corrupt_files_name_the_file(tmp_path):
     bad = tmp_path / "x.mp4"
     bad.write_bytes(b"\x00" * 300)
     with pytest.raises(RecordingError, match="x.mp4.*cannot be opened"):
-        vpt.probe_video(bad)
+        vf.probe_video(bad)
     good = tmp_path / "y.mp4"
     write_mp4(good, 8)
     cut = tmp_path / "cut.mp4"
     cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(RecordingError, match="cut.mp4"):
-        vpt.probe_video(cut)
+        vf.probe_video(cut)
     j = tmp_path / "y.jsonl"
     j.write_text(json.dumps(tick()) + "\n" + json.dumps({"mouse": {"dx": 1, "dy": 0, "buttons": []}}) + "\n")
     with pytest.raises(RecordingError, match=r"y.jsonl' line 2.*'mouse' and 'keyboard'") as e:
@@ -510,7 +511,7 @@ def test_vpt_profile_overlays(profile):
     cfg = load_config(profile, files=[PROFILE_DIR / f"vpt_{profile}.yaml"])
     assert cfg.dynamics.action_space == "keyboard_mouse" and cfg.loader.tasks is None
     assert str(cfg.path(cfg.data_dir)) == f"data/vpt/{profile}"  # = import-vpt's default --out
-    lay = vpt.layout_of(cfg)
+    lay = vf.layout_of(cfg)
     with torch.device("meta"):
         tok, dyn = Tokenizer(cfg.tokenizer), DynamicsModel.from_config(cfg)
     assert (tok.height, tok.width) == (cfg.vpt.height, cfg.vpt.width) == (lay.height, lay.width)

@@ -9,10 +9,9 @@ import torch
 from pathlib import Path
 from dreamer4.config import load_config
 from dreamer4.data.episodes import Dataset
-from dreamer4.experiments.actgen import holdout_windows
+from dreamer4.experiments.windows import generate_pixels, holdout_windows
 from dreamer4.experiments.measure import load_dynamics
 from dreamer4.train.encode import load_tokenizer
-from dreamer4.experiments import rollouts
 from dreamer4.metrics.image import psnr
 torch.set_num_threads(1)
 run = sys.argv[1]; over = sys.argv[2:]
@@ -23,12 +22,12 @@ ds = Dataset.open(Path("data/small"))
 win = holdout_windows(ds, "runs/small/latents", ["overworld"], 96, 8, 1)
 truth = win.image[:, 8:]
 copy = win.image[:, 7:8]
-gen = rollouts.generate(model, tok, cfg, win, 16, 0)
+gen = generate_pixels(model, tok, cfg, win, batch=16, seed=0)
 a = win.action[:, 8]
 perm = np.random.default_rng(0).permutation(len(a))
 import copy as cp
 win2 = cp.copy(win); win2.action = win.action.copy(); win2.action[:, 8] = a[perm]
-gen2 = rollouts.generate(model, tok, cfg, win2, 16, 0)
+gen2 = generate_pixels(model, tok, cfg, win2, batch=16, seed=0)
 pm, pc, ps = psnr(gen, truth)[:, 0], psnr(copy, truth, cap_db=100.0)[:, 0], psnr(gen2, truth)[:, 0]
 changed = (np.abs(truth.astype(int) - copy.astype(int)).mean(axis=(1,2,3,4)) > 1)
 for name, sel in [("all", slice(None)), ("noop", a == 0), ("move", (a >= 1) & (a <= 4)), ("other", a > 4), ("frame changed", changed), ("unchanged", ~changed)]:

@@ -7,7 +7,7 @@ import torch
 from pathlib import Path
 from dreamer4.config import load_config
 from dreamer4.data.episodes import Dataset
-from dreamer4.experiments.actgen import holdout_windows
+from dreamer4.experiments.windows import holdout_windows
 from dreamer4.experiments.measure import load_dynamics
 torch.set_num_threads(1)
 run = sys.argv[1]; over = sys.argv[2:]

@@ -85,12 +85,11 @@ from dreamer4.data.vpt import (
     VPTConfig,
     check_alignment,
     find_recordings,
-    iter_frames,
-    probe_video,
     read_ticks,
     recording_rows,
     split_of,
 )
+from dreamer4.data.vpt_frames import iter_frames, probe_video
 from dreamer4.io import atomic_write, atomic_write_json
 
 IMPORT_VERSION = 1

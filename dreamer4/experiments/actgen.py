@@ -23,7 +23,7 @@ Pipeline, per invocation (every stage resumable, every row skipped while its res
 
 Normalisation (table time, from the result files only): rel = (m − m0)/(m100 − m0) with m0, m100 the
 zero and full rows on the same windows. All models are evaluated on the same windows with the same
-noise, so a paired bootstrap over windows (`relative_scores`) estimates the evaluation noise of the
+noise, so a paired bootstrap over windows (`actgen_report.relative_scores`) estimates the evaluation noise of the
 gap m100 − m0; a gap below `protocol.sigma` of its bootstrap standard errors is reported as "not
 resolved at this scale" instead of a percentage. Training-seed noise is not estimated (one model
 per row).
@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass
@@ -62,6 +61,7 @@ from dreamer4.experiments.cascade import (
     results_dir,
     staleness,
 )
+from dreamer4.experiments.windows import Windows, generate_pixels, holdout_windows, summarise, tokenizer_ceiling
 from dreamer4.experiments.spec import (
     _ID,
     ResolvedRow,
@@ -74,7 +74,7 @@ from dreamer4.experiments.spec import (
     resolve,
     select,
 )
-from dreamer4.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from dreamer4.io import atomic_write_bytes, atomic_write_json
 
 SPEC_PATH = REPO_ROOT / "ablations" / "actgen.yaml"
 TOTAL_HOURS = 2541  # the VPT dataset of the paper's §4.3
@@ -89,7 +89,6 @@ PANEL_KEYS = ("id", "name", "figure", "eval_domains", "zero", "full", "rows")
 # Protocol: keys that define the measurement (a change re-measures) and table-time keys.
 MEASURE_KEYS = ("horizon", "context", "windows", "seed")
 PROTOCOL_KEYS = MEASURE_KEYS + ("batch", "bootstrap", "sigma")
-NOT_RESOLVED = "not resolved at this scale"
 FRAME_WINDOWS = 2  # windows per evaluation domain whose frames are kept (`write_frames`, fig:openl)
 FRAMES_FORMAT = 1  # bump when the frames file layout changes
 
@@ -296,125 +295,17 @@ def label_stats(dataset, loader_cfg) -> dict:
     }
 
 
-# --------------------------------------------------------------------------- evaluation windows
-
-
-@dataclass
-class Windows:
-    """N holdout windows (of every evaluation domain, domain after domain): T = context + horizon
-    frames each. All domains are generated in the same batches."""
-
-    context: int
-    horizon: int
-    domain: list[str]  # (N,) the window's domain
-    ids: list[str]  # (N,) "<episode file>@<start>"
-    z: np.ndarray  # (N, T, N_b, D_b) float32 cached latents
-    image: np.ndarray  # (N, T, H, W, 3) uint8 recorded frames
-    action: np.ndarray  # (N, T) int64; action[t] produced frame t
-    mask: np.ndarray  # (N, T) bool; False only at an episode's reset frame
-
-
-def holdout_windows(dataset, latents_dir: str | Path, domains: Iterable[str], n: int, context: int,
-                    horizon: int) -> Windows:
-    """Per domain, `n` windows evenly spread over every valid window of its holdout episodes (all
-    of them if fewer); deterministic, so every model sees the same windows."""
-    from dreamer4.train.dynamics import latent_file
-
-    T = context + horizon
-    out = {"domain": [], "ids": [], "z": [], "image": [], "action": [], "mask": []}
-    for domain in domains:
-        eps = [e for e in dataset.select("holdout", [domain]) if e.frames >= T]
-        if not eps:
-            longest = max((e.frames for e in dataset.select("holdout", [domain])), default=0)
-            raise ValueError(f"no {domain} holdout episode has {T} frames (context {context} + horizon {horizon}); "
-                             f"the longest has {longest}: collect longer episodes or shorten the protocol")
-        cum = np.concatenate([[0], np.cumsum([e.frames - T + 1 for e in eps])])
-        ranks = np.linspace(0, cum[-1] - 1, num=min(n, int(cum[-1]))).round().astype(np.int64)
-        which = np.searchsorted(cum, ranks, side="right") - 1
-        loaded = (-1, None, None)
-        for e_idx, s in zip(which.tolist(), (ranks - cum[which]).tolist()):
-            if loaded[0] != e_idx:  # ranks ascend, so each episode is read once
-                info = eps[e_idx]
-                loaded = (e_idx, dataset.read(info), np.load(latent_file(latents_dir, info.file)))
-            _, ep, z = loaded
-            out["domain"].append(domain)
-            out["ids"].append(f"{eps[e_idx].file}@{s}")
-            out["z"].append(z[s:s + T])
-            out["image"].append(ep.image[s:s + T])
-            out["action"].append(ep.action[s:s + T])
-            out["mask"].append(np.arange(s, s + T) != 0)
-    return Windows(context=context, horizon=horizon, domain=out["domain"], ids=out["ids"],
-                   **{k: np.stack(out[k]) for k in ("z", "image", "action", "mask")})
-
-
-def _batches(n: int, size: int):
-    for i in range(0, n, size):
-        yield slice(i, min(i + size, n))
-
-
-def _summarise(pixels: list[np.ndarray], win: Windows) -> dict:
-    """uint8 frames (N, H, h, w, 3) in batches → per domain: PSNR / SSIM per frame against the
-    recorded frames, averaged per window (the values the bootstrap resamples) and per step."""
-    from dreamer4.metrics.image import psnr, ssim
-
-    pix, truth = np.concatenate(pixels), win.image[:, win.context:]
-    per_frame = {"psnr": psnr(pix, truth, cap_db=100.0), "ssim": ssim(pix, truth)}  # (N, H) each
-    out = {}
-    for d in dict.fromkeys(win.domain):
-        sel = np.array([x == d for x in win.domain])
-        entry = {"windows": int(sel.sum()), "window_ids": [i for i, x in zip(win.ids, win.domain) if x == d]}
-        for m, v in per_frame.items():
-            entry[m] = float(v[sel].mean())
-            entry[f"{m}_per_window"] = v[sel].mean(1).tolist()
-            entry[f"{m}_by_step"] = v[sel].mean(0).tolist()
-        out[d] = entry
-    return out
-
-
-def tokenizer_ceiling(tok, win: Windows, batch: int) -> dict:
-    """PSNR / SSIM of the tokenizer decoding the *true* latents of the generated frames (context
-    prefilled the same way): the best a perfect dynamics model could score."""
-    import torch
-
-    from dreamer4.sampling import StreamDecoder
-    from dreamer4.tokenizer import to_uint8
-
-    device = next(tok.parameters()).device
-    C, pixels = win.context, []
-    for sl in _batches(len(win.ids), batch):
-        z = torch.from_numpy(win.z[sl]).to(device)
-        dec = StreamDecoder(tok, z.shape[0])
-        dec.prefill(z[:, :C])
-        pixels.append(to_uint8(torch.cat([dec(z[:, t:t + 1]) for t in range(C, C + win.horizon)], dim=1)).cpu().numpy())
-    return _summarise(pixels, win)
+# --------------------------------------------------------------------------- evaluation
 
 
 def generate_scores(model, tok, cfg: Config, win: Windows, *, actions: bool, batch: int, seed: int,
                     frames: Path | None = None) -> dict:
     """The protocol for one model (module docstring, step 3); `actions=False`: unlabeled throughout.
     `frames`: also keep a few windows' frames there for the rollout strip (`write_frames`)."""
-    import torch
-
-    from dreamer4.sampling import InteractiveSampler, StreamDecoder
-    from dreamer4.tokenizer import to_uint8
-
-    device = next(model.parameters()).device
-    C, H, pixels = win.context, win.horizon, []
-    for k, sl in enumerate(_batches(len(win.ids), batch)):
-        z = torch.from_numpy(win.z[sl]).to(device)
-        a = torch.from_numpy(win.action[sl]).to(device)
-        mask = torch.from_numpy(win.mask[sl]).to(device)
-        B = z.shape[0]
-        g = torch.Generator(device=device).manual_seed(seed + k)  # the same noise for every model
-        sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=StreamDecoder(tok, B))
-        out = sampler.generate(
-            H, batch_size=B, context=z[:, :C] if C else None,
-            context_action=a[:, :C] if actions and C else None, context_mask=mask[:, :C] if actions and C else None,
-            actions=a[:, C:] if actions else None, generator=g, decode=True)
-        pixels.append(to_uint8(out["pixels"]).cpu().numpy())
+    pixels = generate_pixels(model, tok, cfg, win, batch=batch, seed=seed, actions=actions)
     if frames is not None:
-        write_frames(frames, win, np.concatenate(pixels), cfg, actions)
-    return _summarise(pixels, win)
+        write_frames(frames, win, pixels, cfg, actions)
+    return summarise([pixels], win)
 
 
 def frames_path(results_root: str | Path, spec: Spec, profile: str, row_id: str) -> Path:
@@ -599,207 +490,6 @@ def run_actgen(profile: str, spec_path: str | Path = SPEC_PATH, rows: Iterable[s
     return [records[r.id] for r in chosen]
 
 
-# --------------------------------------------------------------------------- normalisation
-
-
-def normalise(m: float, m0: float, m100: float) -> float:
-    """fig:actgen's relative score: 0 at the no-action model, 1 at the all-action model."""
-    return (m - m0) / (m100 - m0)
-
-
-def resolved(gap: float, se: float, sigma: float) -> bool:
-    """Is the reference gap m100 − m0 distinguishable from noise: positive and > sigma · se?"""
-    return bool(gap > 0 and gap > sigma * se)
-
-
-def relative_scores(per_window: dict[str, np.ndarray], zero: str, full: str, *, resamples: int, sigma: float,
-                    seed: int = 0, level: float = 0.95) -> dict:
-    """Relative scores of every row in `per_window` ({row: (N,) per-window metric}, the same windows
-    in the same order for every row) with a paired bootstrap over windows.
-
-    Returns {"gap", "gap_se", "resolved", "windows", "resamples", "rows": {row: {"mean", "rel",
-    "rel_low", "rel_high"}}}; rel and its interval are None when the gap is not resolved."""
-    vals = {k: np.asarray(v, np.float64) for k, v in per_window.items()}
-    N = len(vals[zero])
-    for k, v in vals.items():
-        if v.shape != (N,):
-            raise ValueError(f"row {k!r} has {v.shape} per-window values, the zero row {zero!r} has ({N},)")
-    idx = np.random.default_rng(seed).integers(N, size=(resamples, N))
-    boot = {k: v[idx].mean(1) for k, v in vals.items()}  # (resamples,)
-    mean = {k: float(v.mean()) for k, v in vals.items()}
-    gap, gap_b = mean[full] - mean[zero], boot[full] - boot[zero]
-    se = float(gap_b.std(ddof=1)) if resamples > 1 else 0.0
-    ok = resolved(gap, se, sigma)
-    rows = {}
-    q = (100 * (1 - level) / 2, 100 * (1 + level) / 2)
-    for k in vals:
-        entry = {"mean": mean[k], "rel": None, "rel_low": None, "rel_high": None}
-        if ok:
-            good = gap_b > 0
-            rel_b = (boot[k][good] - boot[zero][good]) / gap_b[good]
-            lo, hi = np.percentile(rel_b, q) if len(rel_b) else (math.nan, math.nan)
-            entry.update(rel=normalise(mean[k], mean[zero], mean[full]), rel_low=float(lo), rel_high=float(hi))
-        rows[k] = entry
-    return {"gap": gap, "gap_se": se, "resolved": ok, "windows": N, "resamples": resamples, "rows": rows}
-
-
-# --------------------------------------------------------------------------- table
-
-
-def _pct(x: float | None) -> str:
-    return "—" if x is None or not math.isfinite(x) else f"{100 * x:.0f}%"
-
-
-def _share(x: float) -> str:
-    """A share in percent with enough digits for small shares: 0.39%, 3.9%, 39%, 100%."""
-    v = 100 * x
-    return "0%" if v == 0 else f"{v:.0f}%" if v >= 10 else f"{v:.1f}%" if v >= 1 else f"{v:.2f}%"
-
-
-def _labels_cell(lab: dict) -> str:
-    doms = "" if set(lab["domains_nominal"]) == set(DOMAINS) else f" ({', '.join(lab['domains_nominal'])} only)"
-    return f"{lab['episodes']}/{lab['train_episodes']} ep., {_share(lab['frac_realised'])} of frames{doms}"
-
-
-def _paper_hours(paper: dict) -> str:
-    h = paper.get("hours")
-    return "overworld only" if h is None else f"{h:g} of {TOTAL_HOURS} h ({_share(h / TOTAL_HOURS)})"
-
-
-def build_table(spec: ActgenSpec, profile: str, rows: list[ResolvedRow], records: dict[str, dict],
-                missing: dict[str, str]):
-    """One line per (panel, row): labels, absolute PSNR / SSIM, relative scores or "not resolved",
-    the paper's relative scores (a `dreamer4.report.tables.Table`)."""
-    from dreamer4.report.tables import DASH, Table, hardware
-
-    protocol = spec.protocol_at(profile)
-    by_id = {r.id: r for r in rows}
-    header = ["Experiment", "Model", "Actions (paper)", "Actions (ours)", "Eval", "N", "PSNR", "SSIM",
-              "PSNR rel.", "SSIM rel.", "Paper PSNR rel.", "Paper SSIM rel."]
-    csv_header = ["panel", "id", "model", "paper_hours", "labelled_episodes", "train_episodes", "labelled_frac",
-                  "eval_domains", "windows"] + [f"{m}{s}" for m in METRICS
-                                                for s in ("", "_rel", "_rel_low", "_rel_high", "_gap", "_gap_se",
-                                                          "_resolved")] + ["paper_psnr_rel", "paper_ssim_rel"]
-    cells, raw, notes = [], [], []
-    for panel in spec.panels:
-        have = [rid for rid in panel.rows if rid in records]
-        evald = "+".join(panel.eval_domains)
-
-        def per_window(rid: str, m: str) -> np.ndarray:
-            d = records[rid]["metrics"]["domains"]
-            return np.concatenate([np.asarray(d[dom][f"{m}_per_window"]) for dom in panel.eval_domains])
-
-        ids = {rid: sum((records[rid]["metrics"]["domains"][d]["window_ids"] for d in panel.eval_domains), [])
-               for rid in have}
-        refs_ok = panel.zero in records and panel.full in records
-        rel: dict[str, dict] = {}
-        if refs_ok:
-            bad = [rid for rid in have if ids[rid] != ids[panel.zero]]
-            if bad:
-                notes.append(f"{panel.name}: rows {bad} were evaluated on other windows than {panel.zero!r}; "
-                             f"no relative scores (re-run them)")
-                refs_ok = False
-        if refs_ok:
-            for m in METRICS:
-                rel[m] = relative_scores({rid: per_window(rid, m) for rid in have}, panel.zero, panel.full,
-                                         resamples=protocol["bootstrap"], sigma=protocol["sigma"], seed=protocol["seed"])
-                r = rel[m]
-                unit = " dB" if m == "psnr" else ""
-                verdict = "resolved" if r["resolved"] else NOT_RESOLVED
-                notes.append(f"{panel.name}, {m.upper()}: gap all − no actions = {r['gap']:.4g}{unit} ± "
-                             f"{r['gap_se']:.2g} (bootstrap SE over {r['windows']} windows, {r['resamples']} "
-                             f"resamples; needs > {protocol['sigma']:g} SE): {verdict}.")
-        else:
-            notes.append(f"{panel.name}: relative scores need both references ({panel.zero}, {panel.full}).")
-        for rid in panel.rows:
-            row, rec = by_id[rid], records.get(rid)
-            met = rec["metrics"] if rec else None
-            line = [panel.name, row.name, _paper_hours(row.paper)]
-            line.append(_labels_cell(met["labels"]) if met else DASH)
-            line.append(evald)
-            n = sum(met["domains"][d]["windows"] for d in panel.eval_domains) if met else None
-            line.append(str(n) if n is not None else DASH)
-            vals = {m: float(np.mean(per_window(rid, m))) if met else None for m in METRICS}
-            line += [f"{vals['psnr']:.2f}" if met else DASH, f"{vals['ssim']:.3f}" if met else DASH]
-            raw_m = []
-            for m in METRICS:
-                r = rel.get(m)
-                e = r["rows"].get(rid) if r else None
-                if rid == panel.zero and met:
-                    line.append("0% (ref.)")
-                elif rid == panel.full and met:
-                    line.append("100% (ref.)")
-                elif e is None:
-                    line.append(DASH)
-                elif not r["resolved"]:
-                    line.append(NOT_RESOLVED)
-                else:
-                    line.append(f"{_pct(e['rel'])} [{_pct(e['rel_low'])}, {_pct(e['rel_high'])}]")
-                raw_m += [vals[m], e["rel"] if e else None, e["rel_low"] if e else None, e["rel_high"] if e else None,
-                          r["gap"] if r else None, r["gap_se"] if r else None, r["resolved"] if r else None]
-            paper = row.paper
-            for m in METRICS:
-                v = paper.get(f"{m}_rel")
-                tag = " (def.)" if rid in (panel.zero, panel.full) else ""
-                line.append(f"{v:g}%{tag}" if v is not None else "n/a (figure only)")
-            cells.append(line)
-            lab = met["labels"] if met else {}
-            raw.append([panel.id, rid, row.name, paper.get("hours"), lab.get("episodes"), lab.get("train_episodes"),
-                        lab.get("frac_realised"), evald, n] + raw_m + [paper.get("psnr_rel"), paper.get("ssim_rel")])
-
-    recs = [records[r.id] for r in rows if r.id in records]
-    same = {}
-    for r in recs:
-        same.setdefault(tuple(r["metrics"]["labels"]["files"]), []).append(r["row"]["id"])
-    for group in same.values():
-        if len(group) > 1:
-            notes.append(f"Rows {', '.join(group)} labelled the same episodes at this scale (labels go to whole "
-                         f"episodes, the prefix nearest to the nominal fraction): they trained on identical data.")
-    if recs:
-        m0, p0 = recs[0]["metrics"], recs[0]["protocol"]
-        ceil = "; ".join(f"{d} {c['psnr']:.2f} dB / {c['ssim']:.3f}" for d, c in m0["ceiling"].items())
-        notes.append(f"Ours: profile {profile}; {p0['horizon']}-step generations after {p0['context']} context "
-                     f"frames from holdout episodes, ground-truth actions, decoded by the tokenizer, PSNR/SSIM per "
-                     f"frame on uint8 against the recorded frames; N = holdout windows ({p0['windows']} per domain, "
-                     f"the same windows and noise for every model); the no-action model is evaluated unlabeled. "
-                     f"Tokenizer ceiling (true latents decoded): {ceil}.")
-        notes.append("Rel. = (m − m_none)/(m_all − m_none) with its paired-bootstrap 95% interval over windows; "
-                     "one training seed per row, so training noise is not in the interval.")
-        notes.append("; ".join(hardware(recs)) + ".")
-    notes.append(f"Paper (§4.3): VPT, {TOTAL_HOURS} h; 16-step generations given 320 context frames; its "
-                 f"extrapolation is evaluated on the Nether and End. Only values the text states are shown; "
-                 f"the figure's other values are not in the LaTeX source (n/a).")
-    if missing:
-        notes.append(f"{DASH} = no current result ({'; '.join(f'{k}: {v}' for k, v in missing.items())}). "
-                     f"Run `dreamer4 actgen run --profile {profile}`.")
-    return Table(title=f"{spec.spec.experiment} ({spec.spec.path.name} v{spec.spec.version}), profile {profile}",
-                 header=header, rows=cells, csv_header=csv_header, csv_rows=raw, notes=notes)
-
-
-def write_tables(profile: str, spec_path: str | Path = SPEC_PATH, results_root: str | Path = "results",
-                 overrides: Iterable[str] = ()) -> dict[str, Path]:
-    """Write table.md / table.csv / table.tex from the result files that are current."""
-    from dreamer4.report.tables import to_csv, to_latex, to_markdown
-
-    spec = load_actgen_spec(spec_path)
-    protocol = spec.protocol_at(profile)
-    rows = resolve_actgen(spec, profile, overrides, check=False)
-    records, missing = {}, {}
-    for row in rows:
-        record = read_result(result_path(results_root, spec.spec, profile, row.id))
-        why = current(record, row, spec, protocol)
-        if why is None:
-            records[row.id] = record
-        else:
-            missing[row.id] = why
-    table = build_table(spec, profile, rows, records, missing)
-    out = results_dir(results_root, spec.spec, profile)
-    tex = to_latex(table).replace("dreamer4 cascade table", "dreamer4 actgen table")
-    return {"md": atomic_write_text(out / "table.md", to_markdown(table)),
-            "csv": atomic_write_text(out / "table.csv", to_csv(table)),
-            "tex": atomic_write_text(out / "table.tex", tex)}
-
-
 # --------------------------------------------------------------------------- command line
 
 
@@ -810,6 +500,8 @@ def _cmd_run(args) -> None:
 
 
 def _cmd_table(args) -> None:
+    from dreamer4.experiments.actgen_report import write_tables
+
     paths = write_tables(args.profile, args.spec, args.results, args.overrides)
     print(paths["md"].read_text(), end="")
     print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from dreamer4.config import Config
+from dreamer4.experiments.windows import generate_pixels, holdout_windows, tokenizer_ceiling
 from dreamer4.records import run_record
 from dreamer4.io import atomic_write_json, atomic_write_text
 
@@ -56,32 +57,9 @@ def _mse_by_step(pixels: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return (d ** 2).mean(axis=(0, 2, 3, 4))  # (H,)
 
 
-@torch.inference_mode()
-def generate(model, tok, cfg: Config, win, batch: int, seed: int) -> np.ndarray:
-    """The model's decoded continuation of every window from its true context and recorded actions."""
-    from dreamer4.sampling import InteractiveSampler, StreamDecoder
-    from dreamer4.tokenizer import to_uint8
-
-    device = next(model.parameters()).device
-    C, H, out = win.context, win.horizon, []
-    for k, i in enumerate(range(0, len(win.ids), batch)):
-        sl = slice(i, min(i + batch, len(win.ids)))
-        z = torch.from_numpy(win.z[sl]).to(device)
-        a = torch.from_numpy(win.action[sl]).to(device)
-        mask = torch.from_numpy(win.mask[sl]).to(device)
-        g = torch.Generator(device=device).manual_seed(seed + k)
-        sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=StreamDecoder(tok, z.shape[0]))
-        res = sampler.generate(H, batch_size=z.shape[0], context=z[:, :C], context_action=a[:, :C],
-                               context_mask=mask[:, :C], actions=a[:, C:], generator=g, decode=True)
-        out.append(to_uint8(res["pixels"]).cpu().numpy())
-    return np.concatenate(out)
-
-
 def continuation_check(model, tok, cfg: Config, win, batch: int) -> dict:
-    from dreamer4.experiments.actgen import tokenizer_ceiling
-
     t0 = time.perf_counter()
-    gen = generate(model, tok, cfg, win, batch, cfg.seed)
+    gen = generate_pixels(model, tok, cfg, win, batch=batch, seed=cfg.seed)
     gen_s = time.perf_counter() - t0
     truth = win.image[:, win.context:]
     copy = np.repeat(win.image[:, win.context - 1:win.context], win.horizon, axis=1)
@@ -100,7 +78,7 @@ def continuation_check(model, tok, cfg: Config, win, batch: int) -> dict:
 
 def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> dict:
     t0 = time.perf_counter()
-    gen = generate(model, tok, cfg, win, batch, cfg.seed + 1000)
+    gen = generate_pixels(model, tok, cfg, win, batch=batch, seed=cfg.seed + 1000)
     gen_s = time.perf_counter() - t0
     truth = win.image[:, win.context:]
     mse = _mse_by_step(gen, truth)
@@ -131,7 +109,6 @@ def evaluate_dynamics(cfg: Config, tokenizer_dir: Path | None = None, dynamics_d
                       long_frames: int = 128, batch: int = 16) -> dict:
     """Both checks (module docstring); writes `<out>/rollouts.{json,md}` and returns the record."""
     from dreamer4.data.episodes import Dataset
-    from dreamer4.experiments.actgen import holdout_windows
     from dreamer4.experiments.measure import load_dynamics
     from dreamer4.train.encode import load_tokenizer
     from dreamer4.train.loop import resolve_device

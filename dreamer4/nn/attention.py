@@ -281,6 +281,7 @@ class KVCache:
         self._v: dict[int, torch.Tensor] = {}
         self._kind: dict[int, str] = {}
         self._pending = 0  # frames of the current pass, written into scratch slots
+        self.last_input = None  # for models that read the last written frame's inputs (a tuple; reset clears)
 
     def __repr__(self):
         return f"KVCache(batch={self.batch_size}, frames={self.frames}, pos={self.pos}, layers={self.layers})"
@@ -288,6 +289,7 @@ class KVCache:
     def reset(self) -> None:
         """Forget all frames (keeps the buffers)."""
         self.frames = self.pos = 0
+        self.last_input = None
 
     def begin(self, batch: int, frames: int, layout: TokenLayout) -> None:
         """Called by the transformer before a pass over `frames` new frames."""

@@ -51,6 +51,7 @@ from dreamer4.train.loop import RunningRMS, resolve_device, train_loop, weighted
 from dreamer4.train.tokenizer import BatchStream
 
 LOSS_SCALES = {"dynamics": 1.0}
+SKIP_INIT_BATCHES = 8  # batches whose latents set the context-skip gain of a fresh model
 
 
 # --------------------------------------------------------------------------- checks
@@ -141,6 +142,11 @@ def fit_dynamics(cfg: Config, run_dir: str | Path, batches, holdout: dict, devic
     run = RunDir(run_dir)
     if init_from is not None and not run.last_ckpt.exists():
         model.load_state_dict(load_checkpoint(init_from, map_location=device)["model"])
+    elif model.context_skip and not run.last_ckpt.exists():
+        # data-dependent init from the stream's first batches, read without advancing it
+        if not isinstance(batches, BatchStream):
+            raise TypeError("dynamics.context_skip=true initialises from the data: batches must be a BatchStream")
+        model.init_context_skip(torch.cat([batches.batch_fn(i)["z"].float() for i in range(SKIP_INIT_BATCHES)]))
     norm = RunningRMS(tuple(LOSS_SCALES), rate=cfg.objective.loss_rms_rate).to(device)
     t0 = time.perf_counter()
     summary = train_loop(cfg, run, model, make_step_fn(model, cfg, norm, device), batches,
