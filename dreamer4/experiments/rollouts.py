@@ -159,8 +159,11 @@ def render(r: dict) -> str:
         f"# Dynamics on holdout ({r['config']['profile']} profile)",
         "",
         f"Config hash `{r['config_hash']}`, commit `{r['provenance'].get('git_commit')}`; dynamics trained "
-        f"{tr.get('steps')} steps in {(tr.get('train_time_s') or 0) / 60:.1f} min; K = {r['sampling_steps']} "
-        f"sampling steps, context signal {r['context_signal']}. Evaluation took {r['eval_s']:.0f} s.",
+        f"{tr.get('steps')} steps in {(tr.get('train_time_s') or 0) / 60:.1f} min"
+        f"{' with the context skip' if r['config']['dynamics'].get('context_skip') else ''}; "
+        + ("mean prediction (one pass at τ = 0, d_min: E[z | context, action], not a sample)"
+           if r["config"]["sampling"].get("mean") else f"K = {r['sampling_steps']} sampling steps")
+        + f", context signal {r['context_signal']}. Evaluation took {r['eval_s']:.0f} s.",
         "",
         f"## {c['horizon']}-frame continuations ({c['windows']} holdout windows, {c['context']} context frames, "
         "recorded actions)",
