@@ -76,6 +76,12 @@ def test_evaluate_dynamics_end_to_end(pipeline):
     copy = np.repeat(win.image[:, 1:2], 3, axis=1)
     assert c["copy_last_frame"]["psnr"] == pytest.approx(psnr(copy, win.image[:, 2:], cap_db=100.0).mean())
     assert c["beats_copy_last_frame"] == (c["psnr_gain_ci95"][0] > 0)
+    exact = (copy == win.image[:, 2:]).all(axis=(2, 3, 4)).any(axis=1)
+    assert c["post_hoc"]["windows_copy_exact"] == int(exact.sum())
+    gap = np.asarray(c["model"]["psnr_per_window"]) - np.asarray(c["copy_last_frame"]["psnr_per_window"])
+    assert c["post_hoc"]["psnr_gain_median_db"] == pytest.approx(np.median(gap))
+    if (~exact).any():
+        assert c["post_hoc"]["psnr_gain_db_without_exact"] == pytest.approx(gap[~exact].mean())
     saved = json.loads((root / "out" / "rollouts.json").read_text())
     assert saved["config_hash"] == r["config_hash"] and "git_commit" in saved["provenance"]
     md = (root / "out" / "rollouts.md").read_text()

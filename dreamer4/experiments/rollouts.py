@@ -66,14 +66,25 @@ def continuation_check(model, tok, cfg: Config, win, batch: int) -> dict:
     model_s, copy_s = _scores(gen, truth), _scores(copy, truth)
     ceiling = tokenizer_ceiling(tok, win, batch)[win.domain[0]]
     gap = np.asarray(model_s["psnr_per_window"]) - np.asarray(copy_s["psnr_per_window"])
-    rng = np.random.default_rng(cfg.seed)
-    boot = [gap[rng.integers(len(gap), size=len(gap))].mean() for _ in range(1000)]
+    mean, ci = _bootstrap_mean(gap, cfg.seed)
+    # Post-hoc (added after a result hinged on it): a copied frame identical to the recorded one scores
+    # the 100 dB cap, so one static window can outweigh the rest; report the gain without such windows.
+    exact = (copy == truth).all(axis=(2, 3, 4)).any(axis=1)  # (N,) some copied frame is exact
+    rest_mean, rest_ci = _bootstrap_mean(gap[~exact], cfg.seed) if (~exact).any() else (None, None)
     return {"windows": len(win.ids), "context": win.context, "horizon": win.horizon, "generate_s": gen_s,
             "model": model_s, "copy_last_frame": copy_s,
             "tokenizer_ceiling": {k: ceiling[k] for k in ("psnr", "ssim", "psnr_by_step", "ssim_by_step")},
-            "psnr_gain_db": float(gap.mean()), "psnr_gain_ci95": [float(np.percentile(boot, 2.5)),
-                                                                  float(np.percentile(boot, 97.5))],
-            "windows_model_better": int((gap > 0).sum()), "beats_copy_last_frame": bool(np.percentile(boot, 2.5) > 0)}
+            "psnr_gain_db": mean, "psnr_gain_ci95": ci,
+            "windows_model_better": int((gap > 0).sum()), "beats_copy_last_frame": bool(ci[0] > 0),
+            "post_hoc": {"psnr_gain_median_db": float(np.median(gap)), "windows_copy_exact": int(exact.sum()),
+                         "psnr_gain_db_without_exact": rest_mean, "psnr_gain_ci95_without_exact": rest_ci}}
+
+
+def _bootstrap_mean(x: np.ndarray, seed: int, resamples: int = 1000) -> tuple[float, list[float]]:
+    """Mean of x and its 95% percentile-bootstrap interval."""
+    rng = np.random.default_rng(seed)
+    boot = [x[rng.integers(len(x), size=len(x))].mean() for _ in range(resamples)]
+    return float(x.mean()), [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
 
 
 def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> dict:
@@ -179,6 +190,10 @@ def render(r: dict) -> str:
         f"{c['windows_model_better']}/{c['windows']} windows → "
         f"**{'beats' if c['beats_copy_last_frame'] else 'does not beat'} copy-last-frame**.",
         "",
+        *([f"Post-hoc: median gain {ph['psnr_gain_median_db']:+.2f} dB; in {ph['windows_copy_exact']} windows a "
+           f"copied frame is pixel-identical to the recorded one (PSNR capped at 100 dB); without them "
+           f"{ph['psnr_gain_db_without_exact']:+.2f} dB [{ph['psnr_gain_ci95_without_exact'][0]:+.2f}, "
+           f"{ph['psnr_gain_ci95_without_exact'][1]:+.2f}].", ""] if (ph := c.get("post_hoc")) else []),
         "PSNR by generated step (model / copy): " + ", ".join(
             f"{t + 1}: {m['psnr_by_step'][t]:.1f}/{cp['psnr_by_step'][t]:.1f}"
             for t in sorted({0, 3, 7, c['horizon'] - 1} & set(range(c['horizon'])))),
