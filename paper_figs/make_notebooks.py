@@ -238,6 +238,8 @@ def build(name: str, profile: str = "small", results: str = "results") -> nbform
                       + [_code(SETUP.format(profile=profile, results=results))] + cells())
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     nb.metadata["language_info"] = {"name": "python"}
+    for i, cell in enumerate(nb.cells):  # nbformat draws random ids; fixed ones keep reruns diff-free
+        cell.id = f"{name}-{i:02d}"
     nbformat.validate(nb)
     return nb
 
