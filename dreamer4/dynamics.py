@@ -327,7 +327,7 @@ class DynamicsModel(nn.Module):
                       write: bool) -> Tensor:
         """w_cur ⊙ z̃_t + w_prev ⊙ z̃_{t−1} per frame (`skip_gains`). When streaming, the previous
         frame of the first new one is the last frame written to `cache`, kept on it."""
-        B, T = z.shape[:2]
+        B = z.shape[0]
         last = cache.last_input if cache is not None and cache.frames else None
         prev_z = torch.cat((last[0] if last else z.new_zeros(B, 1, *z.shape[2:]), z[:, :-1]), dim=1)
         prev_tau = torch.cat((last[1] if last else tau.new_zeros(B, 1), tau[:, :-1]), dim=1)
