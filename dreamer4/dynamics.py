@@ -285,17 +285,31 @@ class DynamicsModel(nn.Module):
                 action_mask = action_mask & ~single_image[:, None]
         x = self.embed(z, tau, d, action, action_mask, agent)
         if single_image is None or not bool(single_image.any()) or T == 1:
-            return self.readout(self.transformer(x, self.layout, cache=cache, write=write))
+            return self.readout(self._transform(x, cache, write))
         if cache is not None:
             raise ValueError("single_image items cannot be streamed with a KV cache")
         S, D = x.shape[2:]
         h = torch.empty_like(x)
         seq = ~single_image
         if bool(seq.any()):
-            h[seq] = self.transformer(x[seq], self.layout)
+            h[seq] = self._transform(x[seq])
         img = x[single_image]  # (B_i, T, S, D) → (B_i·T, 1, S, D): every frame its own sequence
-        h[single_image] = self.transformer(img.reshape(-1, 1, S, D), self.layout).reshape(img.shape)
+        h[single_image] = self._transform(img.reshape(-1, 1, S, D)).reshape(img.shape)
         return self.readout(h)
+
+    def _transform(self, x: Tensor, cache: KVCache | None = None, write: bool = False) -> Tensor:
+        compiled = self.__dict__.get("_compiled_transformer")
+        if compiled is not None and self.training and cache is None:
+            return compiled(x, self.layout)
+        return self.transformer(x, self.layout, cache=cache, write=write)
+
+    def compile_for_training(self) -> None:
+        """`torch.compile` the transformer for training-mode forwards without a cache (`train.compile`):
+        inductor fuses the many small element-wise ops (norms, RoPE, casts) that take half of an eager
+        CPU step. Evaluation and streaming stay eager (no compile of the cache paths). Shapes are
+        dynamic because the batch splits into sequences and single images by a random count and T
+        alternates. Kept out of the module tree, so state_dict keys are unchanged."""
+        self.__dict__["_compiled_transformer"] = torch.compile(self.transformer, dynamic=True)
 
     # ----------------------------------------------------------------------- context skip
 

@@ -425,3 +425,23 @@ def test_context_skip_needs_x_prediction_and_leaves_older_hashes_alone():
     base = load_config("small")
     assert config_hash(base) == config_hash(load_config("small", overrides=["dynamics.context_skip=false"]))
     assert config_hash(base) != config_hash(load_config("small", overrides=["dynamics.context_skip=true"]))
+
+
+def test_compiled_training_forward_equals_eager_and_keeps_the_state_dict():
+    model = tiny().train()
+    keys = list(model.state_dict())
+    z, tau, d, a, m = inputs(B=4, T=4)
+    single = torch.tensor([False, True, False, True])
+    eager = model(z, tau, d, a, m, single).pred
+    model.compile_for_training()
+    calls = []
+    compiled = model.__dict__["_compiled_transformer"]
+    model.__dict__["_compiled_transformer"] = lambda *args: calls.append(1) or compiled(*args)
+    torch.testing.assert_close(model(z, tau, d, a, m, single).pred, eager, rtol=1e-4, atol=1e-5)
+    assert len(calls) == 2  # the sequences and the single images
+    assert list(model.state_dict()) == keys
+    model.eval()  # evaluation and streaming stay eager
+    with torch.no_grad():
+        model(z, tau, d, a, m)
+        model(z[:, :1], tau[:, :1], d[:, :1], a[:, :1], m[:, :1], cache=model.init_cache(4), write=True)
+    assert len(calls) == 2

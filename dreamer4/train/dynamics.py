@@ -147,6 +147,8 @@ def fit_dynamics(cfg: Config, run_dir: str | Path, batches, holdout: dict, devic
         if not isinstance(batches, BatchStream):
             raise TypeError("dynamics.context_skip=true initialises from the data: batches must be a BatchStream")
         model.init_context_skip(torch.cat([batches.batch_fn(i)["z"].float() for i in range(SKIP_INIT_BATCHES)]))
+    if cfg.train.compile:
+        model.compile_for_training()  # the compile (a minute or two on 2 cores) counts toward the time budget
     norm = RunningRMS(tuple(LOSS_SCALES), rate=cfg.objective.loss_rms_rate).to(device)
     t0 = time.perf_counter()
     summary = train_loop(cfg, run, model, make_step_fn(model, cfg, norm, device), batches,
