@@ -8,7 +8,7 @@ ARGS    ?=
 SPEC    ?= ablations/cascade.yaml
 STAMP   := .venv/.installed
 
-.PHONY: install test bench regress regress-baseline world-model table-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv
+.PHONY: install test bench regress regress-baseline world-model dynamics-vs-copy table-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv
 
 install: $(STAMP)
 
@@ -48,6 +48,19 @@ world-model: install
 	$(PY) -m dreamer4 encode --profile $(PROFILE) $(ARGS)
 	$(PY) -m dreamer4 train dynamics --profile $(PROFILE) $(ARGS)
 	$(PY) -m dreamer4 eval dynamics --profile $(PROFILE) $(ARGS)
+
+# The dynamics quality test (docs/dynamics.md "Beating copy-last-frame"): a 20-minute diffusion-forcing
+# model with the context skip, compiled, on both cores (keep the machine otherwise idle), scored as
+# mean predictions on 128 holdout windows → results/dynamics/$(PROFILE)/context_skip_df_compile_seed$(SEED)/.
+# Needs the latents of `make world-model`. ≈ 21 min per seed.
+SEED     ?= 0
+DYN_FAST := dynamics.context_skip=true objective.shortcut=false train.threads=2 train.steps=10000 train.compile=true
+dynamics-vs-copy: install
+	$(PY) -m dreamer4 train dynamics --profile $(PROFILE) --run-dir runs/$(PROFILE)/dyn-skip-df-compile-s$(SEED) \
+		$(DYN_FAST) seed=$(SEED) $(ARGS)
+	$(PY) -m dreamer4 eval dynamics --profile $(PROFILE) --dynamics runs/$(PROFILE)/dyn-skip-df-compile-s$(SEED) \
+		--out results/dynamics/$(PROFILE)/context_skip_df_compile_seed$(SEED) $(DYN_FAST) seed=$(SEED) \
+		sampling.mean=true sampling.steps=1 sampling.context_signal=0.984375 $(ARGS)
 
 # The design cascade (tab:ablations): resumable; finished rows are skipped.
 table-ablations: install

@@ -285,6 +285,16 @@ def test_fit_dynamics_logs_and_resumes_exactly(tmp_path):
     assert [r["loss"] for r in again] == [r["loss"] for r in train]
 
 
+def test_step_times_cover_every_batch_length_not_only_the_logged_steps(tmp_path):
+    from dreamer4.train.dynamics import fit_dynamics
+    from dreamer4.train.tokenizer import BatchStream
+
+    cfg = _smoke_cfg(tmp_path, "train.log_every=4")  # the only logged step, 4, is the long batch
+    record = fit_dynamics(cfg, tmp_path / "run", BatchStream(lambda i: _synthetic_batch(cfg, i)), _holdout(cfg),
+                          device=torch.device("cpu"))
+    assert set(record["train_step_s_by_len"]) == {"4", "8"}
+
+
 def test_long_batches_must_exceed_the_context(tmp_path):
     from dreamer4.train.dynamics import check_lengths
 

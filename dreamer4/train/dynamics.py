@@ -21,6 +21,10 @@ Evaluation every `train.eval_every` steps (fixed holdout windows, fixed noise, f
   the next `sampling.eval_frames` are generated with the KV cache from the true actions;
   `rollout_mse` (latent MSE to the ground truth, mean over frames) plus first/last frame.
 
+`train.compile=true` compiles the transformer for the training forwards
+(`DynamicsModel.compile_for_training`): 1.7× faster steps on 2 CPU cores (0.14 vs 0.24 s, DF + context
+skip at small); the cold compile (≈ 100 s) is part of the time budget.
+
 Run folder (`runs/<profile>/dynamics` unless `run_dir`): config.yaml, metrics.jsonl,
 checkpoints/last.pt, results.json (train-step seconds median, params, final metrics).
 
@@ -154,13 +158,9 @@ def fit_dynamics(cfg: Config, run_dir: str | Path, batches, holdout: dict, devic
     summary = train_loop(cfg, run, model, make_step_fn(model, cfg, norm, device), batches,
                          lambda: evaluate(model, cfg, holdout, device), extra_modules={"loss_norm": norm},
                          device=device, desc="dynamics")
-    train = read_metrics(run.metrics_path, "train")
     evals = read_metrics(run.metrics_path, "eval")
-    steps_s = [r["step_s"] for r in train if "step_s" in r]
-    by_len: dict[int, list[float]] = {}
-    for r in train:
-        if "step_s" in r and "seq_len" in r:
-            by_len.setdefault(int(r["seq_len"]), []).append(r["step_s"])
+    by_len = summary["step_s"]  # every step of this process, by batch length
+    steps_s = [dt for v in by_len.values() for dt in v]
     record = run_record(cfg)
     record.update({
         "kind": "dynamics",
@@ -169,9 +169,9 @@ def fit_dynamics(cfg: Config, run_dir: str | Path, batches, holdout: dict, devic
         "layout": repr(model.layout),
         "steps": summary["step"], "train_time_s": summary["elapsed_s"], "stopped_by": summary["stopped_by"],
         "session_wall_s": time.perf_counter() - t0,
-        # median over logged steps (every train.log_every-th step is timed in the log)
+        # medians over every step this process ran (after a resume: the resumed part)
         "train_step_s": statistics.median(steps_s) if steps_s else None,
-        "train_step_s_by_len": {str(k): statistics.median(v) for k, v in sorted(by_len.items())},
+        "train_step_s_by_len": {k: statistics.median(v) for k, v in sorted(by_len.items(), key=lambda kv: int(kv[0]))},
         "final": {k: v for k, v in summary["last_eval"].items() if k != "kind"},
         "final_train": summary["last_train"],
         "curve": [{k: e.get(k) for k in ("step", "time_s", "holdout_loss", "rollout_mse")} for e in evals],

@@ -159,7 +159,10 @@ def train_loop(
 ) -> dict:
     """Train `model` per `cfg.optim` / `cfg.train`, resuming from `run.last_ckpt` if present.
 
-    Returns `{"step", "elapsed_s", "stopped_by", "last_train", "last_eval"}`.
+    Returns `{"step", "elapsed_s", "stopped_by", "last_train", "last_eval", "step_s"}`; `step_s`
+    holds the wall time of every step this process ran, by the step's `seq_len` output ("all"
+    without one): logged steps alone can be a biased sample (with `log_every = long_every` every
+    logged step is a long batch).
     Under torchrun `batches` yields global batches (each rank keeps its rows) and every rank
     returns the same summary; see the module docstring.
     """
@@ -212,6 +215,7 @@ def train_loop(
         model.train()
         return metrics.write(step, "eval", time_s=elapsed, **result)
 
+    step_s: dict[str, list[float]] = {}
     bar = Progress(tc.steps, initial=step, desc=desc)
     last_train, last_eval, stopped_by = {}, {}, "steps"
     model.train()
@@ -241,6 +245,7 @@ def train_loop(
         step += 1
         dt = time.perf_counter() - t0
         elapsed += dt
+        step_s.setdefault(str(int(out["seq_len"])) if "seq_len" in out else "all", []).append(dt)
         if step % tc.log_every == 0 or step == tc.steps:
             values = {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in out.items()}
             values = distributed.reduce_metrics(values, sum_keys=("tokens",))  # mean over ranks
@@ -263,4 +268,4 @@ def train_loop(
     metrics.close()
     distributed.barrier()  # rank 0's files are complete before any rank returns
     return {"step": step, "elapsed_s": elapsed, "stopped_by": stopped_by,
-            "last_train": last_train, "last_eval": last_eval}
+            "last_train": last_train, "last_eval": last_eval, "step_s": step_s}
