@@ -1,5 +1,7 @@
 """Dynamics model: token layout, action encoding, agent isolation, single images, sizes."""
 
+import shutil
+
 import pytest
 import torch
 
@@ -437,6 +439,7 @@ def test_context_skip_needs_x_prediction_and_leaves_older_hashes_alone():
     assert config_hash(base) != config_hash(load_config("small", overrides=["dynamics.context_skip=true"]))
 
 
+@pytest.mark.skipif(not (shutil.which("g++") or shutil.which("c++")), reason="inductor needs a C++ compiler")
 def test_compiled_training_forward_equals_eager_and_keeps_the_state_dict():
     model = tiny().train()
     keys = list(model.state_dict())
