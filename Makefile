@@ -4,11 +4,15 @@ PROFILE ?= small
 # Extra dotted config overrides for the experiment targets, e.g. ARGS="optim.lr=0.001 loader.batch_size=8"
 # (pass the same ones to every target that reads those results: they change the config hashes).
 ARGS    ?=
-# The cascade spec of `make table-ablations` (ablations/cascade_long.yaml: 4× the training per row).
+# The cascade spec of `make table-ablations` (ablations/cascade_long.yaml: 4× the compute per row, 3 seeds).
 SPEC    ?= ablations/cascade.yaml
+# Results root of the experiment targets: a fresh folder reproduces beside the committed results/.
+RESULTS ?= results
+# Processes measuring seed groups at once (one thread each: one per core on a 2-core machine).
+JOBS    ?= 2
 STAMP   := .venv/.installed
 
-.PHONY: install test bench regress regress-baseline world-model dynamics-vs-copy table-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv
+.PHONY: install test bench regress regress-baseline world-model dynamics-vs-copy table-ablations reproduce-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv departures departures-check scorecard scorecard-check
 
 install: $(STAMP)
 
@@ -62,15 +66,24 @@ dynamics-vs-copy: install
 		--out results/dynamics/$(PROFILE)/context_skip_df_compile_seed$(SEED) $(DYN_FAST) seed=$(SEED) \
 		sampling.mean=true sampling.steps=1 sampling.context_signal=0.984375 $(ARGS)
 
-# The design cascade (tab:ablations): resumable; finished rows are skipped.
+# The design cascade (tab:ablations): every row at the spec's seeds, an equal FLOP budget per row;
+# resumable, finished (row, seed) pairs are skipped. RESULTS=DIR reproduces into DIR.
 table-ablations: install
-	$(PY) -m dreamer4 cascade run --spec $(SPEC) --profile $(PROFILE) $(ARGS)
-	$(PY) -m dreamer4 cascade table --spec $(SPEC) --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 cascade run --spec $(SPEC) --profile $(PROFILE) --results $(RESULTS) --jobs $(JOBS) $(ARGS)
+	$(PY) -m dreamer4 cascade table --spec $(SPEC) --profile $(PROFILE) --results $(RESULTS) $(ARGS)
+
+# The suite's own reproducibility check: the cascade into RESULTS (not results/), then row by row and
+# claim by claim against the committed results → $(RESULTS)/<experiment>/$(PROFILE)/reproduction.md.
+reproduce-ablations: install
+	@test "$(RESULTS)" != "results" || { echo "reproduce-ablations: set RESULTS=DIR (a fresh folder)"; exit 2; }
+	$(MAKE) table-ablations RESULTS=$(RESULTS)
+	$(PY) -m dreamer4 cascade compare --spec $(SPEC) --profile $(PROFILE) --results $(RESULTS) $(ARGS)
 
 # fig:nfe: FVD vs sampling steps K, shortcut vs diffusion forcing (ablations/nfe.yaml) → results/nfe/.
 figure-nfe: install
-	$(PY) -m dreamer4 cascade run --spec ablations/nfe.yaml --profile $(PROFILE) $(ARGS)
-	$(PY) -m paper_figs.fig_nfe --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 cascade run --spec ablations/nfe.yaml --profile $(PROFILE) --results $(RESULTS) --jobs $(JOBS) $(ARGS)
+	$(PY) -m dreamer4 cascade table --spec ablations/nfe.yaml --profile $(PROFILE) --results $(RESULTS) $(ARGS)
+	$(PY) -m paper_figs.fig_nfe --profile $(PROFILE) --results $(RESULTS) $(ARGS)
 
 # Action generalization (fig:actgen).
 table-actgen: install
@@ -95,3 +108,20 @@ notebooks: install
 
 clean-venv:
 	rm -rf .venv
+
+# docs/departures.md: every departure from the paper with its config switch and measured A/B, rendered
+# from docs/departures.yaml (dreamer4/report/departures.py). The check fails when the page is stale or a
+# switch key / evidence file does not exist.
+departures: install
+	$(PY) -m dreamer4.report.departures
+
+departures-check: install
+	$(PY) -m dreamer4.report.departures --check
+
+# results/scorecard.md: every claim of the paper's experiments with its verdict, interval, seeds, N,
+# commit, CPU and precision, from result files only (dreamer4/report/scorecard.py).
+scorecard: install
+	$(PY) -m dreamer4.report.scorecard --profile $(PROFILE) --results $(RESULTS)
+
+scorecard-check: install
+	$(PY) -m dreamer4.report.scorecard --profile $(PROFILE) --results $(RESULTS) --check

@@ -36,16 +36,16 @@ base:
 profiles:
   # small: 2 × 80 episodes of 400 steps (≈ 64k frames, the cascade's data size) → 144 train
   # episodes, so the 10-hour point (0.39%) still labels one episode (a prefix needs > 127 equal
-  # episodes to be non-empty at 10/2541). Six dynamics models × 5 min.
+  # episodes to be non-empty at 10/2541). Six dynamics models × 450 steps.
   small:
     collect.episodes: 80
     collect.length: 400
-    train.time_budget_s: 300
+    train.steps: 450  # ≈ 5 min per model on an AMX CPU (bf16); ≈ 2.5× that on AVX2 (fp32)
 
 tokenizer:
   profiles:
     small:
-      train.time_budget_s: 600
+      train.steps: 1800
 
 protocol:
   horizon: 16     # generated frames per window (paper: 16-step generations)

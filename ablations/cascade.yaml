@@ -16,12 +16,12 @@
 # Bump `version` when the measurement protocol changes (what is measured, how, on which data):
 # result files of another version are re-measured. Config changes need no bump: every result
 # is keyed by its row's config hash too.
-version: 1
+version: 2
 experiment: ablations
 description: >-
   Cascade of model design choices (tab:ablations): from a naive diffusion forcing transformer
   (K=64, v-prediction, v-loss, dense attention in every layer, N_z = final/4) to Dreamer 4.
-metrics: [train_step_s, fps, fvd]
+metrics: [train_step_s, fps, fvd, kvd]
 
 # The naive diffusion forcing transformer. "Single batch length": every batch is long (T2 > C),
 # as the paper's baseline trains on full-length sequences; alternating many short T1 batches with
@@ -43,20 +43,27 @@ base:
   # tokens carry more channels each (paper profile: 64 × 128 → 128 × 64 → 256 × 32).
   dynamics.spatial_tokens: {from: profile, div: 4}
 
-# Per-profile additions to `base` (sizes only, never design steps). Every row trains for the same
-# wall time, as the paper's 48 hours per row.
+# Seeds per row: every row runs at each seed, and rows at one seed share their random draws (init,
+# data order, generation noise) so comparisons are paired (docs/cascade.md "Seeds and verdicts").
+# Fixed before the run; never raised after seeing results.
+seeds:
+  smoke: [0, 1]
+  small: [0, 1]
+  gpu: [0, 1, 2]
+  paper: [0]
+
+# Equal training compute per row, the machine-independent form of the paper's 48 hours per row:
+# train.steps = budget / the row's FLOPs per step (`dreamer4.train.budget`), so cheaper designs train
+# longer. small: ≈ 70 steps of the final design, ≈ 170 of the first row (docs/cascade.md "Budget").
+budget:
+  smoke: 1.2e+8
+  small: 4.0e+12
+
+# Per-profile additions to `base` (sizes and training settings only, never design steps).
 profiles:
   small:
-    # Per-row training wall time. Estimate on a quiet 2-core machine (docs/cascade.md "Measurement"):
-    # shared stages ≈ 36 min (data 3, tokenizer 20 = the profile's own budget, encode ≈ 10, BC + FVD
-    # reference ≈ 3), then 13 rows × (120 s + ≈ 90 s of timing, FPS and FVD) ≈ 46 min: ≈ 83 min in all.
-    train.time_budget_s: 120
-    # The training recipe these committed results were measured with (before the profile adopted
-    # lr 1e-3 / batch 8 / bootstrap_frac 0.25 for its 20-minute world model): kept so they stay
-    # current; a training setting, not a design step.
-    optim.lr: 0.0003
-    loader.batch_size: 16
-    objective.bootstrap_frac: null
+    # A short budget: warm up over the first 20 steps (the profile's 100 would be most of a row).
+    optim.warmup_steps: 20
 
 rows:
   - id: df
@@ -138,12 +145,13 @@ rows:
       dynamics.spatial_tokens: {times: 2}
     paper: {train_step_s: 1.7, fps: 21.4, fvd: 57}
 
-# The claims of §4.4 about this table, as rules. Each check compares `metric` of `row` with the
-# same metric of `vs` (ratio = row / vs) and expects it to `increase` (ratio > 1 + tolerance),
-# `decrease` (< 1 − tolerance), `no_increase` (≤ 1 + tolerance) or `no_decrease` (≥ 1 − tolerance);
-# a measured spread (`<metric>_spread` in the results) widens the band of "inconclusive".
-# `dreamer4 cascade table` writes the verdicts to claims.md; on the paper's own numbers every
-# claim holds (tested).
+# The claims of §4.4 about this table, as rules fixed before the run. Each check compares `metric`
+# of `row` with the same metric of `vs` (ratio = row / vs) and expects it to `increase` (by more than
+# `tolerance`), `decrease`, `no_increase` (not by more than the tolerance), `no_decrease`, or
+# `no_change` (within ± tolerance: two one-sided tests). The verdict is read off the ratio's 95%
+# interval over the seeds (`level`): reproduced when it lies wholly on the paper's side of the
+# tolerance, contradicted when wholly on the other, inconclusive otherwise (dreamer4/report/claims.py).
+# `dreamer4 cascade table` writes claims.md; on the paper's own numbers every claim holds (tested).
 claims:
   - id: fewer_steps_degrade
     claim: K=4 without shortcut degrades FVD
@@ -179,6 +187,10 @@ claims:
     claim: time-factorized long context speeds inference
     checks:
       - {metric: fps, row: time_factorized, vs: gqa, expect: increase, tolerance: 0.05}
+  - id: registers
+    claim: register tokens do not change FVD measurably
+    checks:
+      - {metric: fvd, row: registers, vs: time_factorized, expect: no_change, tolerance: 0.1}
   - id: spatial_tokens
     claim: more spatial tokens improve FVD and cost speed
     checks:

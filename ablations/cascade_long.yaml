@@ -1,20 +1,21 @@
-# The design cascade with longer training per row: 480 s at the small profile (4× cascade.yaml's
-# 120 s), with the small profile's own fast-learning recipe (lr 1e-3, batch 8, bootstrap_frac 0.25)
-# instead of the recipe cascade.yaml pins for its committed results. Same rows, claims and paper
+# The design cascade with 4× the training compute per row and 3 seeds. Same rows, claims and paper
 # numbers (inherited); results in results/ablations_long/<profile>/, shared stages (data,
-# tokenizer, BC policy, FVD reference) reused from runs/<profile>/shared/.
+# tokenizer, BC policy, FVD reference) reused from runs/<profile>/shared/. Several hours at small on
+# both cores: resumable, one result file per finished (row, seed).
 #
-#   make table-ablations SPEC=ablations/cascade_long.yaml   # ≈ 13 × (480 + ≈ 90) s + shared ≈ 2.2 h at small
+#   make table-ablations SPEC=ablations/cascade_long.yaml
 #
-# Why: at 120 s per row every FVD claim of cascade.yaml is unresolved (docs/cascade.md "FVD against
-# training time").
+# Why: at cascade.yaml's budget most FVD claims stay inconclusive (docs/cascade.md).
 extends: cascade.yaml
 experiment: ablations_long
 description: >-
-  tab:ablations with 4× the training per row (480 s at small) and the small profile's fast recipe.
+  tab:ablations with 4× the training compute per row and 3 seeds.
+seeds:
+  small: [0, 1, 2]
+# 4× cascade.yaml's compute per row.
+budget:
+  smoke: 4.8e+8
+  small: 1.6e+13
 profiles:
   small:
-    train.time_budget_s: 480
-    optim.lr: 0.001
-    loader.batch_size: 8
-    objective.bootstrap_frac: 0.25
+    optim.warmup_steps: 50

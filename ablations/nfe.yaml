@@ -7,7 +7,7 @@
 # step size; `dreamer4.objectives.step_condition`), so its K < 64 points are plain Euler steps of
 # a model trained for K = 64. The paper's figure gives no numbers in its source, only the claim
 # of its caption, so there are no `paper` blocks here.
-version: 1
+version: 2
 experiment: nfe
 description: >-
   FVD versus sampling steps K for shortcut forcing and diffusion forcing (fig:nfe), both x-loss
@@ -20,15 +20,17 @@ base:
   objective.loss_space: x
   objective.ramp: true
 
+# Two trained models, each with twice a cascade row's compute (`ablations/cascade.yaml` budget).
+seeds:
+  smoke: [0, 1]
+  small: [0, 1]
+budget:
+  smoke: 2.4e+8
+  small: 8.0e+12
+
 profiles:
   small:
-    train.time_budget_s: 240  # same wall time per model as each cascade row
-    # The training recipe these committed results were measured with (before the profile adopted
-    # lr 1e-3 / batch 8 / bootstrap_frac 0.25 for its 20-minute world model): kept so they stay
-    # current; a training setting, not a design step.
-    optim.lr: 0.0003
-    loader.batch_size: 16
-    objective.bootstrap_frac: null
+    optim.warmup_steps: 20
 
 sweep:
   key: sampling.steps

@@ -89,7 +89,8 @@ def test_fps_ratio_k4_vs_k64(benchmark, setup):
 
 
 def test_cache_speedup_at_context_32(benchmark, setup):
-    cfg = load_config(PROFILE, overrides=["dynamics.transformer.context=32"])
+    # no long batches are drawn here; with them the profile's T2 (32 at small) would have to exceed C
+    cfg = load_config(PROFILE, overrides=["dynamics.transformer.context=32", "loader.long_every=0"])
     torch.manual_seed(0)
     model = DynamicsModel.from_config(cfg).eval()
     sampler = InteractiveSampler(model, cfg.objective, cfg.sampling)
@@ -98,3 +99,23 @@ def test_cache_speedup_at_context_32(benchmark, setup):
     benchmark.extra_info.update(cached_s=cached, recompute_s=recompute, speedup=recompute / cached)
     benchmark.pedantic(lambda: None, rounds=1, iterations=1)
     assert recompute / cached >= 3, f"cache speed-up {recompute / cached:.1f}× < 3× at context 32"
+
+
+def test_auto_precision_is_no_slower_than_fp32(benchmark):
+    """`train.precision: auto` must never pick an emulated bf16 (AVX2: ~10× slower steps): the profile's
+    train step under auto vs forced fp32, in this run. Goal: auto ≤ 1.15 × fp32 (equal on AVX2, where auto
+    is fp32; faster on AMX / AVX-512 BF16, where auto is bf16)."""
+    from dreamer4.metrics.speed import train_step_seconds
+    from dreamer4.train.precision import precision_record
+
+    torch.set_num_threads(THREADS)
+    seconds = {}
+    for precision in ("fp32", "auto"):
+        cfg = load_config(PROFILE, overrides=[f"train.precision={precision}"])
+        seconds[precision] = train_step_seconds(dynamics_train_step(cfg), steps=4, warmup=1)["train_step_s"]
+    rec = precision_record("auto", "cpu")
+    benchmark.extra_info.update(profile=PROFILE, threads=THREADS, auto_resolved=rec["resolved"],
+                                detected_by=rec["detected_by"], fp32_step_s=seconds["fp32"],
+                                auto_step_s=seconds["auto"], ratio=seconds["auto"] / seconds["fp32"])
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)
+    assert seconds["auto"] <= 1.15 * seconds["fp32"], (rec, seconds)

@@ -1,6 +1,6 @@
 """The FPS regression gate's measurement as a pytest-benchmark: its `--benchmark-json` output is the
 committed baseline `benchmarks/baselines/<profile>-fps.json` that `dreamer4 regress fps` reads
-(`dreamer4.experiments.regress`; docs/cascade.md "Regression gates").
+(`dreamer4.experiments.fps`, gated by `dreamer4.experiments.regress`; docs/cascade.md "Regression gates").
 
 Refresh: `make regress-baseline PROFILE=small`, i.e.
 `DREAMER4_BENCH_PROFILE=small .venv/bin/python -m pytest -q benchmarks/test_bench_regress.py --benchmark-only
@@ -14,7 +14,7 @@ timing stats are of the whole measurement (one round) and are not gated.
 
 import os
 
-from dreamer4.experiments.regress import measure_fps
+from dreamer4.experiments.fps import measure_fps
 
 PROFILE = os.environ.get("DREAMER4_BENCH_PROFILE", "small")
 THREADS = int(os.environ.get("DREAMER4_BENCH_THREADS", "1"))

@@ -5,6 +5,12 @@ repository also works from elsewhere, e.g. `dreamer4/profiles/vpt_gpu.yaml`) and
 overrides, resolved by `dreamer4.config.load_config`. Overrides may come anywhere after the command
 (also after its options: `import-vpt SRC --out DIR vpt.height=144`). Commands import their
 implementation lazily so `dreamer4 --help` stays fast.
+
+Errors: a project error — bad input, not a bug (`PROJECT_ERRORS`: a config key or value, a dataset
+folder, manifest or episode file, a checkpoint, the I3D weights, a missing input file) — is printed
+as one line on stderr naming the file, key or value and what was expected, exit status 2, no
+traceback. `--debug` (anywhere on the line) re-raises it with the full traceback. Anything else is a
+bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -13,6 +19,32 @@ import argparse
 import sys
 
 from dreamer4.config import PROFILES, ConfigError, dump_yaml, load_config
+
+
+# (module, class, label) of the project errors, most specific first. Looked up in `sys.modules` rather
+# than imported: an exception of a class exists only once its module was imported, and importing
+# `train.checkpoint` / `metrics.i3d` (torch) just to print a config error would cost seconds.
+PROJECT_ERRORS = (
+    ("dreamer4.config", "ConfigError", "config error"),  # SpecError subclasses it
+    ("dreamer4.data.episodes", "DatasetError", "dataset error"),  # EpisodeError: one episode file
+    ("dreamer4.train.checkpoint", "CheckpointError", "checkpoint error"),
+    ("dreamer4.metrics.i3d", "I3DWeightsError", "I3D weights"),
+    ("builtins", "FileNotFoundError", "file not found"),  # a missing input named by the command line
+)
+
+
+def project_error(e: BaseException) -> str | None:
+    """The label of `e` if it is a project error (`PROJECT_ERRORS`), else None (a bug)."""
+    for module, name, label in PROJECT_ERRORS:
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None and isinstance(e, cls):
+            return label
+    return None
+
+
+def one_line(e: BaseException) -> str:
+    """An error's message on one line (YAML and torch messages span several)."""
+    return " ".join(line.strip() for line in str(e).splitlines() if line.strip()) or type(e).__name__
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -140,20 +172,21 @@ def _add_spec_common(p: argparse.ArgumentParser, positional_spec: bool = False) 
 
 
 def _cmd_spec_show(args):
-    from dreamer4.experiments.spec import format_rows, load_spec, resolve
+    from dreamer4.experiments.resolve import format_rows, resolve
+    from dreamer4.experiments.spec import load_spec
 
     spec = load_spec(_spec_file(args.spec))
     print(format_rows(spec, resolve(spec, args.profile, args.overrides), args.profile), end="")
 
 
-def _load_measure(ref: str | None):
+def _load_measure(ref: str | None, flag: str = "--measure"):
     if ref is None:
-        return None  # run_cascade's DEFAULT_MEASURE
+        return None  # run_cascade's DEFAULT_MEASURE / DEFAULT_STAGES
     import importlib
 
     module, _, name = ref.partition(":")
     if not name:
-        raise ConfigError(f"--measure {ref!r} must look like package.module:function")
+        raise ConfigError(f"{flag} {ref!r} must look like package.module:name")
     return getattr(importlib.import_module(module), name)
 
 
@@ -162,8 +195,23 @@ def _cmd_cascade_run(args):
 
     rows = [r for item in args.rows for r in item.split(",") if r] if args.rows else None
     try:
-        run_cascade(args.profile, _spec_file(args.spec), rows, _load_measure(args.measure),
-                    overrides=args.overrides, results_root=args.results)
+        measure, spec = _load_measure(args.measure), _spec_file(args.spec)
+        stages = _load_measure(args.stages, "--stages")
+        if args.jobs > 1:
+            from dreamer4.experiments.cascade import run_parallel
+            from dreamer4.experiments.spec import load_spec
+
+            seeds = tuple(args.seeds) if args.seeds else load_spec(spec).seeds_at(args.profile)
+            run_cascade(args.profile, spec, rows, measure, stages=stages, overrides=args.overrides,
+                        results_root=args.results, seeds=seeds, prepare_only=True)
+            argv = ["cascade", "run", "--spec", spec, "--profile", args.profile, "--results", args.results,
+                    *([f"--rows={','.join(rows)}"] if rows else []),
+                    *([f"--measure={args.measure}"] if args.measure else []),
+                    *([f"--stages={args.stages}"] if args.stages else []), *args.overrides]
+            run_parallel(argv, seeds, args.jobs)
+            return
+        run_cascade(args.profile, spec, rows, measure, stages=stages, overrides=args.overrides,
+                    results_root=args.results, seeds=args.seeds or None)
     except NotImplementedError as e:
         print(f"dreamer4: {e}", file=sys.stderr)
         raise SystemExit(3) from None
@@ -177,8 +225,20 @@ def _cmd_cascade_table(args):
     print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
 
 
+def _cmd_cascade_compare(args):
+    from dreamer4.report.reproduce import write_comparison
+
+    path = write_comparison(_spec_file(args.spec), args.profile, args.results, args.against, args.overrides)
+    print(path.read_text(), end="")
+    print(f"wrote {path}", file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dreamer4", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="dreamer4", description=__doc__.splitlines()[0],
+                                     epilog="Errors in a config, dataset, checkpoint or input file are one line on "
+                                            "stderr with exit status 2; --debug shows their traceback.")
+    parser.add_argument("--debug", action="store_true",
+                        help="on an error, show the full traceback instead of one line (accepted anywhere on the line)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("config", help="configuration tools").add_subparsers(dest="sub", required=True)
@@ -275,14 +335,27 @@ def build_parser() -> argparse.ArgumentParser:
     r = cas.add_parser("run", help="measure every row without a current result (resumable)")
     _add_spec_common(r)
     r.add_argument("--rows", action="append", metavar="ID[,ID...]", help="only these rows (repeatable)")
-    r.add_argument("--results", default="results", help="results root (default: %(default)s)")
+    r.add_argument("--results", default="results",
+                   help="results root (default: %(default)s; a fresh folder reproduces beside the committed one)")
+    r.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
+                   help="only these of the spec's seeds (default: all of them)")
+    r.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="measure seed groups in N processes at once, after the shared stages (default: 1)")
     r.add_argument("--measure", default=None, metavar="MODULE:FUNC",
                    help="measure implementation (default: dreamer4.experiments.cascade.DEFAULT_MEASURE)")
+    r.add_argument("--stages", default=None, metavar="MODULE:NAME",
+                   help="shared stages, a tuple of cascade.Stage (default: dreamer4.experiments.cascade.DEFAULT_STAGES)")
     r.set_defaults(func=_cmd_cascade_run)
     tb = cas.add_parser("table", help="write table.{md,csv,tex} and claims.md from the result files")
     _add_spec_common(tb)
     tb.add_argument("--results", default="results", help="results root (default: %(default)s)")
     tb.set_defaults(func=_cmd_cascade_table)
+    cp = cas.add_parser("compare", help="a reproduction (--results DIR) beside the committed results, row by row "
+                                        "and claim by claim, with intervals → DIR/.../reproduction.md")
+    _add_spec_common(cp)
+    cp.add_argument("--results", required=True, help="the fresh reproduction's results root")
+    cp.add_argument("--against", default="results", help="the committed results root (default: %(default)s)")
+    cp.set_defaults(func=_cmd_cascade_compare)
     return parser
 
 
@@ -290,7 +363,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Parse, letting `key=value` overrides follow options too: argparse stops filling a trailing
     `nargs="*"` positional at the first option, so `SRC --out DIR a.b=1` would leave `a.b=1` over."""
     parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv  # global, but accepted after the command too (where one adds it on a rerun)
+    args, extra = parser.parse_known_args([a for a in argv if a != "--debug"])
+    args.debug = debug
     stray = [x for x in extra if x.startswith("-") or "=" not in x]
     if stray or (extra and not hasattr(args, "overrides")):
         parser.error(f"unrecognized arguments: {' '.join(stray or extra)}")
@@ -300,14 +376,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; 0 on success, 2 on a project error (one line on stderr, module docstring)."""
     args = parse_args(argv)
     from dreamer4.records import code_version
 
-    code_version()  # the code this run starts from (results written hours later still name it)
     try:
+        code_version()  # the code this run starts from (results written hours later still name it)
         args.func(args)
-    except ConfigError as e:
-        print(f"dreamer4: config error: {e}", file=sys.stderr)
+    except Exception as e:
+        label = project_error(e)
+        if label is None or args.debug:
+            raise
+        print(f"dreamer4: {label}: {one_line(e)}", file=sys.stderr)
         return 2
     return 0
 

@@ -264,11 +264,12 @@ class OptimConfig:
 class TrainConfig:
     """One training run's loop settings (shared by every `dreamer4 train` command)."""
 
+    # Training length, fixed before training starts: a result depends on config, seed and code only,
+    # never on the clock (specs derive it from an equal-compute budget: `dreamer4.train.budget`).
     steps: int = 1000
-    # Stop once this much wall time (training + eval + checkpoints, summed over resumes) is
-    # spent; the cosine schedule then anneals by elapsed/time_budget_s. None = steps only.
-    time_budget_s: float | None = None
-    precision: Literal["fp32", "bf16"] = "bf16"  # bf16 = torch.autocast around the forward
+    # auto = bf16 autocast where the device runs bf16 natively (CUDA, CPUs with AMX / AVX-512 BF16),
+    # fp32 elsewhere (AVX2 emulates bf16 matmuls ~100× slower); `dreamer4.train.precision`.
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto = cuda if available
     # torch.compile (inductor) the training forward: fuses the many small elementwise ops
     # (norms, RoPE, soft cap) that dominate on CPU; costs a one-off compile of minutes on 2 cores.
@@ -604,6 +605,31 @@ def validate(cfg: Config) -> None:
                     f"(tokenizer.image_height={tok.image_height}, tokenizer.image_size={tok.image_size}); "
                     f"with dynamics.action_space=keyboard_mouse the imported VPT frames must be the "
                     f"tokenizer's frames (see dreamer4/profiles/vpt_gpu.yaml)")
+    check_sampling_steps(cfg.sampling.steps, cfg.objective.k_max)
+    check_context_lengths(cfg)
+
+
+def check_sampling_steps(steps: int, k_max: int) -> None:
+    """K sampling steps need d = 1/K on the d grid and τ = i/K on the K_max grid: K must divide K_max
+    (`objectives.check_steps` also checks K_max itself, for samplers built without a config)."""
+    if steps < 1 or k_max % steps:
+        valid = [str(k) for k in (2 ** i for i in range(max(k_max, 1).bit_length())) if k_max % k == 0]
+        raise ConfigError(f"sampling steps K={steps} must divide objective.k_max={k_max} "
+                          f"(valid: {', '.join(valid)})")
+
+
+def check_context_lengths(cfg: Config) -> None:
+    """T2 > C whenever long batches are drawn (paper §3.4: long batches exist so the model does not
+    always see a start frame inside its window), and the evaluation context fits the window."""
+    lc, C = cfg.loader, cfg.dynamics.transformer.context
+    long_used = lc.length_schedule == "long" or lc.long_every > 0
+    if long_used and lc.long_seq_len <= C:
+        raise ConfigError(f"loader.long_seq_len={lc.long_seq_len} must exceed the dynamics context "
+                          f"dynamics.transformer.context={C} (long batches exist so the model does not always "
+                          f"see a start frame inside its window)")
+    sc = cfg.sampling
+    if sc.eval_context > C - 1:
+        raise ConfigError(f"sampling.eval_context={sc.eval_context} must be ≤ C − 1 = {C - 1}")
 
 
 def _validate_transformer(t: TransformerConfig, where: str) -> None:
@@ -624,9 +650,11 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-# Fields that choose how a run executes, not what it computes (the DDP test proves N ranks × B/N
-# equal 1 rank × B), left out of the hash so that results stay current across them.
-EXECUTION_ONLY = {TrainConfig: ("parallel",)}
+# Fields that choose how or where a run executes, not what it computes, left out of the hash so
+# that results stay current across them: the DDP test proves N ranks × B/N equal 1 rank × B, and
+# where data and runs live is not what they are (a dataset's identity is its manifest checksum,
+# which the stages that read it key their outputs by).
+EXECUTION_ONLY = {TrainConfig: ("parallel",), Config: ("data_dir", "runs_dir")}
 # Fields added after results were stored, hashed only when set away from their default (which
 # reproduces the earlier behaviour exactly), so adding them left those results current.
 ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed", "context_skip": False},

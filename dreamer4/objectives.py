@@ -48,7 +48,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from dreamer4.config import ObjectiveConfig
+from dreamer4.config import ObjectiveConfig, check_sampling_steps
 
 # (z_tau, tau, d) -> network output, (B, T, N, D). tau and d are (B, T) floats on the K_max grid.
 Network = Callable[[Tensor, Tensor, Tensor], Tensor]
@@ -65,11 +65,10 @@ def check_k_max(k_max: int) -> None:
 
 
 def check_steps(steps: int, k_max: int) -> None:
-    """K sampling steps need d = 1/K on the d grid and τ = i/K on the K_max grid."""
+    """K sampling steps need d = 1/K on the d grid and τ = i/K on the K_max grid (the K | K_max rule is
+    `config.check_sampling_steps`, which `load_config` applies too; raises `ConfigError`)."""
     check_k_max(k_max)
-    if steps < 1 or k_max % steps:
-        raise ValueError(f"sampling steps K={steps} must divide objective.k_max={k_max} "
-                         f"(valid: {', '.join(str(2 ** i) for i in range(int(math.log2(k_max)) + 1))})")
+    check_sampling_steps(steps, k_max)
 
 
 def sample_tau_d(shape: tuple[int, ...], cfg: ObjectiveConfig, generator: torch.Generator | None = None,

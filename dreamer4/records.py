@@ -78,4 +78,8 @@ def provenance(extra: dict | None = None) -> dict:
 
 def run_record(cfg: Config, **extra: Any) -> dict:
     """Standard header of every result JSON: resolved config, its hash, provenance."""
-    return {"config": to_dict(cfg), "config_hash": config_hash(cfg), "provenance": provenance(extra)}
+    from dreamer4.train.precision import precision_record
+
+    device = None if cfg.train.device == "auto" else cfg.train.device
+    prov = provenance({"precision": precision_record(cfg.train.precision, device), **(extra or {})})
+    return {"config": to_dict(cfg), "config_hash": config_hash(cfg), "provenance": prov}

@@ -2,9 +2,9 @@
 
 Every figure reads result files under `results/` only, and only those the tables would use:
 - cascade specs (`ablations/cascade.yaml`, `ablations/nfe.yaml`): the rows whose JSON is current
-  for the spec at the profile (`dreamer4.experiments.cascade.load_results`: same config hash,
-  spec version, sweep), as `dreamer4 cascade table`;
-- actgen: the same plus the measured protocol (`dreamer4.experiments.actgen.current`);
+  for the spec at the profile (`dreamer4.experiments.results.load_results`: same config hash,
+  spec version, sweep), each row's seeds averaged (`results.aggregate`), as `dreamer4 cascade table`;
+- actgen: the same plus the measured protocol (`dreamer4.experiments.actgen_spec.current`);
 - diamond: the rows in the last `diamond eval`'s `success.csv` (the tables list exactly the rows
   that were current; their checkpoints live under `runs/`, which figures do not read), each row's
   JSON with the spec's version.
@@ -52,15 +52,20 @@ def cascade_records(experiment: str, profile: str, results: str | Path, override
                     need: Iterable[str] | None = None):
     """(spec, rows, {row id: current record}) of a cascade spec; `need`: row ids that must have one
     (None: at least one row)."""
-    from dreamer4.experiments.cascade import load_results, result_path, results_dir
-    from dreamer4.experiments.spec import load_spec, resolve
+    from dreamer4.experiments.results import aggregate, load_results, results_dir, seed_path
+    from dreamer4.experiments.resolve import resolve
+    from dreamer4.experiments.spec import load_spec
 
     spec = load_spec(SPECS[experiment])
     rows = resolve(spec, profile, overrides, check=False)
-    records, why = load_results(spec, profile, rows, results)
+    by_seed, why = load_results(spec, profile, rows, results)
+    records = {rid: aggregate(spec, seeds) for rid, seeds in by_seed.items()}
+    result_path = lambda results, spec, profile, rid: seed_path(results, spec, profile, rid, spec.seeds_at(profile)[0])  # noqa: E731
     if need is None and not records:
-        reasons = "; ".join(sorted(set(why.values())))
-        word = "holds no result" if reasons == "no result" else f"holds no current result ({reasons})"
+        whys = sorted(set(why.values()))
+        reasons = "; ".join(whys)
+        word = "holds no result" if all(w.endswith(": no result") or w == "no result" for w in whys) \
+            else f"holds no current result ({reasons})"
         raise missing(results_dir(results, spec, profile) / "*.json", word, experiment, profile)
     _check_needed(list(need or []), records, why, lambda rid: result_path(results, spec, profile, rid),
                   experiment, profile)
@@ -70,15 +75,17 @@ def cascade_records(experiment: str, profile: str, results: str | Path, override
 def _check_needed(need: list[str], records: dict, why: dict, path: Callable, experiment: str, profile: str) -> None:
     gone = [rid for rid in need if rid not in records]
     if gone:
-        reasons = "; ".join(sorted({why[rid] for rid in gone}))
-        word = "not found" if reasons == "no result" else f"not current ({reasons})"
+        whys = sorted({why[rid] for rid in gone})
+        reasons = "; ".join(whys)
+        word = "not found" if all(w.endswith(": no result") or w == "no result" for w in whys) \
+            else f"not current ({reasons})"
         raise missing(", ".join(str(path(rid)) for rid in gone), word, experiment, profile)
 
 
 def actgen_records(profile: str, results: str | Path, overrides: Sequence[str] = (), need: Iterable[str] = ()):
     """(spec, rows, {row id: current record}, protocol at the profile, {row id: why it has none}) of
     `ablations/actgen.yaml`."""
-    from dreamer4.experiments import actgen as A
+    from dreamer4.experiments import actgen_spec as A
     from dreamer4.experiments.cascade import read_result, result_path
 
     spec = A.load_actgen_spec()
@@ -99,7 +106,7 @@ def actgen_records(profile: str, results: str | Path, overrides: Sequence[str] =
 
 def diamond_records(profile: str, results: str | Path, need: Iterable[str] = ()):
     """(spec, {row id: record}) of the rows in `results/diamond/<profile>/success.csv` (module docstring)."""
-    from dreamer4.experiments import diamond as D
+    from dreamer4.experiments import diamond_spec as D
 
     spec = D.load_spec()
     out = Path(results) / "diamond" / profile

@@ -47,7 +47,7 @@ def panel_scores(panel, records: dict, protocol: dict) -> dict:
 
 def load(results: str | Path = "results", profile: str = "small", overrides=()) -> dict:
     """{"profile", "panels": [{"panel", "rows", "scores", "labels"}], "records", "protocol"}."""
-    from dreamer4.experiments.actgen import load_actgen_spec
+    from dreamer4.experiments.actgen_spec import load_actgen_spec
 
     need = list(dict.fromkeys(rid for p in load_actgen_spec().panels for rid in p.rows))
     spec, rows, records, protocol, _ = common.actgen_records(profile, results, overrides, need=need)

@@ -29,7 +29,7 @@ def load(results: str | Path = "results", profile: str = "small", overrides=()) 
     for row in rows:
         points = records[row.id]["metrics"]["sweep"]
         curves[row.id] = {"name": row.name, "k": [p["value"] for p in points], "fvd": [p["fvd"] for p in points],
-                          "spread": [p.get("fvd_spread") or 0.0 for p in points],
+                          "spread": [p.get("fvd_ci95") or 0.0 for p in points],  # 95% over seeds
                           "n": sorted({p["fvd_chunks"] for p in points})}
     return {"profile": profile, "key": spec.sweep.key, "curves": curves, "records": records}
 
@@ -57,7 +57,7 @@ def plot(data: dict):
     ax.set_ylabel("FVD (lower is better)")
     ax.set_ylim(0, ax.get_ylim()[1] * 1.45)  # headroom: the legend sits above the curves
     n_text = f"N = {ns[0]}" if len(ns) == 1 else f"N = {ns[0]}–{ns[-1]}"
-    legend = ax.legend(loc="upper right", title=f"{n_text} 16-frame chunks, profile {data['profile']}; bands: bootstrap s.d.",
+    legend = ax.legend(loc="upper right", title=f"{n_text} 16-frame chunks, profile {data['profile']}; bands: 95% interval over seeds",
                        title_fontsize=6)
     legend.get_title().set_color("0.35")
     fig.tight_layout()

@@ -27,9 +27,9 @@ REFERENCES = ("contractor", "random")
 
 
 def load(results: str | Path = "results", profile: str = "small", rows: tuple[str, ...] | None = None) -> dict:
-    """{"profile", "rows": [diamond.Row], "records", "milestones": [mapped milestone names], "protocol"}."""
+    """{"profile", "rows": [diamond_spec.Row], "records", "milestones": [mapped milestone names], "protocol"}."""
     from dreamer4.envs.tasks import MILESTONES
-    from dreamer4.experiments.diamond import load_spec
+    from dreamer4.experiments.diamond_spec import load_spec
 
     spec_rows = [r for r in load_spec().rows if rows is None or r.id in rows]
     spec, records = common.diamond_records(profile, results, need=[r.id for r in spec_rows])
@@ -48,7 +48,7 @@ def plot(data: dict):
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    from dreamer4.experiments.diamond import PAPER_NAMES
+    from dreamer4.experiments.diamond_spec import PAPER_NAMES
 
     style.apply()
     agents = [r for r in data["rows"] if r.id not in REFERENCES]

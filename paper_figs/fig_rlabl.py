@@ -29,7 +29,7 @@ MILESTONES = ("crafting_table", "wooden_pickaxe", "stone_pickaxe", "iron_pickaxe
 
 
 def load(results: str | Path = "results", profile: str = "small", milestones=MILESTONES) -> dict:
-    from dreamer4.experiments.diamond import MAPPED, load_spec
+    from dreamer4.experiments.diamond_spec import MAPPED, load_spec
 
     bad = [m for m in milestones if m not in MAPPED]
     if bad:
@@ -43,7 +43,7 @@ def load(results: str | Path = "results", profile: str = "small", milestones=MIL
 def plot(data: dict):
     import matplotlib.pyplot as plt
 
-    from dreamer4.experiments.diamond import PAPER_NAMES
+    from dreamer4.experiments.diamond_spec import PAPER_NAMES
 
     style.apply()
     ms, rows = data["milestones"], data["rows"]

@@ -91,7 +91,8 @@ def _ablations() -> list:
                 spec, rows, records = loaded
                 first = next(iter(records.values()))
                 print("ours, protocol:", json.dumps(first["metrics"].get("protocol"), indent=1))
-                print("ours, train budget per row:", first["config"]["train"]["time_budget_s"], "s")
+                print("ours, train steps per row (equal FLOP budget):",
+                      {rid: rec["config"]["train"]["steps"] for rid, rec in records.items()})
                 print("\\n".join(common.provenance_lines(records)))
             """),
         _md("## tab:ablations — ours beside the paper's"),
@@ -99,7 +100,7 @@ def _ablations() -> list:
             from dreamer4.experiments.spec import load_spec
             from dreamer4.report.tables import build, to_markdown
 
-            table, claims = build(load_spec(common.SPECS["ablations"]), PROFILE, RESULTS)
+            table, claims, _ = build(load_spec(common.SPECS["ablations"]), PROFILE, RESULTS)
             display(Markdown(to_markdown(table)))
             if claims:
                 display(Markdown(claims))
@@ -111,7 +112,7 @@ def _ablations() -> list:
             4 steps approaches diffusion forcing with 64.
             """),
         _code("""
-            table, claims = build(load_spec(common.SPECS["nfe"]), PROFILE, RESULTS)
+            table, claims, _ = build(load_spec(common.SPECS["nfe"]), PROFILE, RESULTS)
             display(Markdown(to_markdown(table)))
             if claims:
                 display(Markdown(claims))

@@ -12,19 +12,19 @@ import yaml
 
 from dreamer4.data.episodes import Episode, write_dataset
 from dreamer4.data.loader import SequenceLoader
-from dreamer4.experiments.actgen import (
+from dreamer4.experiments.actgen import label_stats, run_actgen
+from dreamer4.experiments.actgen_spec import (
     LABEL_KEYS,
     SPEC_PATH,
     TOTAL_HOURS,
     current,
-    label_stats,
     load_actgen_spec,
     resolve_actgen,
-    run_actgen,
     tokenizer_config,
 )
 from dreamer4.experiments.actgen_report import NOT_RESOLVED, build_table, normalise, relative_scores, resolved, write_tables
-from dreamer4.experiments.spec import SpecError, config_diff
+from dreamer4.experiments.resolve import config_diff
+from dreamer4.experiments.spec import SpecError
 
 AMOUNT = ("actions_0h", "actions_10h", "actions_100h", "actions_1000h", "actions_all")
 
@@ -76,7 +76,7 @@ def test_spec_resolves_at_every_profile(spec, profile):
     tok = tokenizer_config(spec, rows, profile)
     assert tok.tokenizer == rows[0].config.tokenizer and tok.data_dir == "data/{profile}-actgen"
     if profile == "small":
-        assert tok.train.time_budget_s == 600 and rows[0].config.train.time_budget_s == 300
+        assert tok.train.steps == 1800 and rows[0].config.train.steps == 450  # step budgets, never the clock
 
 
 def _write_spec(tmp_path, edit):

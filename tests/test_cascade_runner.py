@@ -1,4 +1,5 @@
-"""The cascade runner: per-row result files, skip-and-resume, shared stages, metric contract.
+"""The cascade runner: per-(row, seed) result files, skip-and-resume, shared stages, metric contract,
+parallel seed jobs.
 
 A fake measure stands in for training: its numbers are a function of the row's config plus a draw
 from torch's RNG (so the runner's per-row seeding is what makes a resumed run equal an
@@ -16,9 +17,10 @@ from dreamer4.experiments.cascade import (
     Placeholder,
     Stage,
     placeholder_measure,
-    result_path,
     run_cascade,
+    seed_groups,
 )
+from dreamer4.experiments.results import seed_path
 from dreamer4.experiments.spec import load_spec
 
 CASCADE = REPO_ROOT / "ablations" / "cascade.yaml"
@@ -39,6 +41,7 @@ class FakeMeasure:
         steps = c.sampling.steps
         return {"train_step_s": 0.1 * c.dynamics.spatial_tokens + noise, "fps": 100.0 / (steps + 1),
                 "fvd": 300.0 / (1 + row.index) + noise, "fvd_chunks": 8, "fvd_extractor": "fake-i3d",
+                "kvd": 1.0 + noise, "kvd_chunks": 8, "seed": c.seed, "loader_seed": c.loader.seed,
                 "shared": sorted(k for k in shared if k != "progress")}
 
 
@@ -50,11 +53,12 @@ def stage_counter(calls):
     return (Stage("data", run, ("collect", "tokenizer")),)
 
 
-def metrics_of(root, spec, ids):
+def metrics_of(root, spec, ids, seeds=(0, 1)):
     out = {}
     for rid in ids:
-        rec = json.loads(result_path(root, spec, "smoke", rid).read_text())
-        out[rid] = (rec["metrics"], rec["config_hash"], rec["spec"]["version"])
+        for seed in seeds:
+            rec = json.loads(seed_path(root, spec, "smoke", rid, seed).read_text())
+            out[rid, seed] = (rec["metrics"], rec["config_hash"], rec["spec"]["version"])
     return out
 
 
@@ -63,11 +67,15 @@ def test_run_writes_one_self_describing_file_per_row(tmp_path):
     measure = FakeMeasure()
     records = run_cascade("smoke", CASCADE, rows=["df", "k4"], measure=measure, stages=stage_counter(calls),
                           results_root=tmp_path / "results", work_dir=tmp_path / "work", log=log.append)
-    assert [r["row"]["id"] for r in records] == ["df", "k4"] and measure.calls == ["df", "k4"]
+    assert [(r["row"]["id"], r["seed"]) for r in records] == [("df", 0), ("df", 1), ("k4", 0), ("k4", 1)]
+    assert measure.calls == ["df", "df", "k4", "k4"]
     assert calls == ["smoke"]  # the shared stage ran once
-    rec = json.loads((tmp_path / "results/ablations/smoke/df.json").read_text())
-    assert rec["metrics"]["shared"] == ["data"]
-    assert rec["spec"] == {"path": "ablations/cascade.yaml", "version": 1}
+    rec = json.loads((tmp_path / "results/ablations/smoke/df/seed1.json").read_text())
+    assert rec["metrics"]["shared"] == ["data"] and rec["seed"] == 1
+    assert rec["metrics"]["seed"] == rec["metrics"]["loader_seed"] == 1 == rec["config"]["seed"]
+    assert rec["spec"] == {"path": "ablations/cascade.yaml", "version": 2}
+    assert rec["row"]["train_steps"] == rec["config"]["train"]["steps"] and rec["row"]["flops_per_step"] > 0
+    assert rec["provenance"]["precision"]["resolved"] in ("fp32", "bf16")
     assert rec["config"]["sampling"]["steps"] == 64 and len(rec["config_hash"]) == 12
     assert rec["row"]["name"] == "Diffusion Forcing Transformer" and rec["row"]["parent"] is None
     assert rec["row"]["diff"]["sampling.steps"] == [2, 64]
@@ -75,7 +83,7 @@ def test_run_writes_one_self_describing_file_per_row(tmp_path):
     assert "git_commit" in rec["code_version"] and "machine" in rec["provenance"]
     assert not list((tmp_path / "results").rglob("*.tmp"))
     text = "\n".join(log)
-    assert "row 1/2 df (Diffusion Forcing Transformer): start" in text
+    assert "row 1/4 seed 0 df (Diffusion Forcing Transformer): start" in text
     assert "train 50%" in text and "ETA" in text
 
 
@@ -84,19 +92,19 @@ def test_interrupted_run_resumes_and_matches_an_uninterrupted_one(tmp_path):
     full = FakeMeasure()
     run_cascade("smoke", CASCADE, measure=full, stages=(), results_root=tmp_path / "a", work_dir=tmp_path / "w",
                 log=lambda s: None)
-    assert full.calls == list(spec.ids)
+    assert full.calls == [rid for rid in spec.ids for _ in (0, 1)]
 
     killed = FakeMeasure(fail_at="alt_lengths")  # row 7 of 13
     with pytest.raises(KeyboardInterrupt):
         run_cascade("smoke", CASCADE, measure=killed, stages=(), results_root=tmp_path / "b",
                     work_dir=tmp_path / "w", log=lambda s: None)
-    done = sorted(p.stem for p in (tmp_path / "b/ablations/smoke").glob("*.json"))
-    assert done == sorted(spec.ids[:6])
+    done = sorted(p.parent.name for p in (tmp_path / "b/ablations/smoke").glob("*/seed*.json"))
+    assert done == sorted(rid for rid in spec.ids[:6] for _ in (0, 1))
 
     resumed = FakeMeasure()
     run_cascade("smoke", CASCADE, measure=resumed, stages=(), results_root=tmp_path / "b", work_dir=tmp_path / "w",
                 log=lambda s: None)
-    assert resumed.calls == list(spec.ids[6:])  # finished rows were not re-measured
+    assert resumed.calls == [rid for rid in spec.ids[6:] for _ in (0, 1)]  # finished pairs were not re-measured
     assert metrics_of(tmp_path / "b", spec, spec.ids) == metrics_of(tmp_path / "a", spec, spec.ids)
 
     again, log = FakeMeasure(), []
@@ -112,13 +120,15 @@ def test_config_or_version_changes_re_measure(tmp_path):
     run_cascade("smoke", CASCADE, rows=["df", "k4"], measure=FakeMeasure(), **kw)
     m = FakeMeasure()
     run_cascade("smoke", CASCADE, rows=["df", "k4"], measure=m, overrides=["optim.lr=0.001"], **kw)
-    assert m.calls == ["df", "k4"]  # every row's config hash changed
-    bumped = tmp_path / "cascade_v2.yaml"
-    bumped.write_text(CASCADE.read_text().replace("version: 1", "version: 2", 1))
+    assert m.calls == ["df", "df", "k4", "k4"]  # every row's config hash changed
+    bumped = tmp_path / "cascade_v3.yaml"
+    bumped.write_text(CASCADE.read_text().replace("version: 2", "version: 3", 1))
     m = FakeMeasure()
-    run_cascade("smoke", bumped, rows=["k4"], measure=m, overrides=["optim.lr=0.001"], **kw)
-    assert m.calls == ["k4"]
-    assert json.loads((root / "ablations/smoke/k4.json").read_text())["spec"]["version"] == 2
+    run_cascade("smoke", bumped, rows=["k4"], measure=m, overrides=["optim.lr=0.001"], seeds=[1], **kw)
+    assert m.calls == ["k4"]  # one seed asked for
+    assert json.loads((root / "ablations/smoke/k4/seed1.json").read_text())["spec"]["version"] == 3
+    with pytest.raises(Exception, match=r"seeds \[7\] are not among the spec's seeds \[0, 1\]"):
+        run_cascade("smoke", CASCADE, rows=["k4"], measure=m, seeds=[7], **kw)
 
 
 def test_placeholders_refuse_before_any_work(tmp_path):
@@ -135,7 +145,7 @@ def test_placeholders_refuse_before_any_work(tmp_path):
 
 def test_bad_metrics_write_nothing(tmp_path):
     def no_n(row, shared, out_dir):
-        return {"train_step_s": 1.0, "fps": 2.0, "fvd": 3.0, "fvd_extractor": "x"}
+        return {"train_step_s": 1.0, "fps": 2.0, "fvd": 3.0, "fvd_extractor": "x", "kvd": 0.1, "kvd_chunks": 4}
 
     with pytest.raises(MeasureError, match="fvd_chunks"):
         run_cascade("smoke", CASCADE, rows=["df"], measure=no_n, stages=(), results_root=tmp_path,
@@ -160,7 +170,7 @@ def test_sweep_spec_measures_each_row_once_with_all_points(tmp_path):
 
     records = run_cascade("smoke", NFE, measure=measure, stages=(), results_root=tmp_path, work_dir=tmp_path / "w",
                           log=lambda s: None)
-    assert [r["row"]["id"] for r in records] == ["shortcut_forcing", "diffusion_forcing"]
+    assert [r["row"]["id"] for r in records] == ["shortcut_forcing"] * 2 + ["diffusion_forcing"] * 2
     assert records[0]["sweep"] == {"key": "sampling.steps", "values": [1, 2, 4, 8, 16, 32, 64]}
     with pytest.raises(MeasureError, match="sweep values"):
         run_cascade("smoke", NFE, measure=lambda r, s, o: {"sweep": measure(r, s, o)["sweep"][:3]}, stages=(),
@@ -179,7 +189,7 @@ def test_cli_cascade_run_with_a_plugged_measure_then_table(tmp_path, capsys, mon
     monkeypatch.chdir(tmp_path)  # rows' work folders go to ./runs
     assert main(["cascade", "run", "--profile", "smoke", "--rows", "df,k4", "--rows", "shortcut",
                  "--results", results, "--measure", "fake_measure_mod:measure"]) == 0
-    assert mod.measure.calls == ["df", "k4", "shortcut"]
+    assert mod.measure.calls == ["df", "df", "k4", "k4", "shortcut", "shortcut"]
     assert main(["cascade", "table", "--profile", "smoke", "--results", results]) == 0
     out = capsys.readouterr().out
     assert "| + Shortcut model |" in out and "| + X-Prediction | — |" in out
@@ -196,3 +206,33 @@ def test_cli_cascade_run_placeholder_exits_3(tmp_path, capsys, monkeypatch):
         main(["cascade", "run", "--profile", "smoke", "--rows", "df", "--results", str(tmp_path)])
     assert e.value.code == 3
     assert "not implemented yet" in capsys.readouterr().err
+
+
+def test_seed_groups_deal_round_robin():
+    assert seed_groups((0, 1, 2), 2) == [(0, 2), (1,)]
+    assert seed_groups((0, 1), 5) == [(0,), (1,)]
+    assert seed_groups((3,), 1) == [(3,)]
+
+
+def test_cli_jobs_measure_seeds_in_parallel_processes_equal_to_one_process(tmp_path, monkeypatch):
+    """`--jobs 2`: the shared stages once, then one process per seed group; same files as one process."""
+    import sys
+
+    (tmp_path / "fake_measure_par.py").write_text(
+        "import torch\n"
+        "def measure(row, shared, out_dir):\n"
+        "    noise = torch.rand(()).item()\n"
+        "    return {'train_step_s': 1.0 + noise, 'fps': 2.0, 'fvd': 3.0 + row.index, 'fvd_chunks': 4,\n"
+        "            'fvd_extractor': 'fake', 'kvd': 0.1, 'kvd_chunks': 4}\n"
+        "STAGES = ()\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path) + ":" + str(REPO_ROOT))
+    monkeypatch.chdir(tmp_path)
+    common = ["cascade", "run", "--profile", "smoke", "--rows", "df", "--measure", "fake_measure_par:measure",
+              "--stages", "fake_measure_par:STAGES"]
+    assert main([*common, "--results", str(tmp_path / "one")]) == 0
+    assert main([*common, "--results", str(tmp_path / "par"), "--jobs", "2"]) == 0
+    spec = load_spec(CASCADE)
+    one, par = metrics_of(tmp_path / "one", spec, ["df"]), metrics_of(tmp_path / "par", spec, ["df"])
+    assert one == par
+    del sys.modules["fake_measure_par"]

@@ -15,9 +15,12 @@ import torch
 
 from dreamer4.cli import main
 from dreamer4.config import REPO_ROOT
+from dreamer4.experiments import bc_policy as BC
 from dreamer4.experiments import measure as M
-from dreamer4.experiments.cascade import result_path, run_cascade
-from dreamer4.experiments.spec import load_spec, resolve
+from dreamer4.experiments.cascade import run_cascade
+from dreamer4.experiments.results import seed_path
+from dreamer4.experiments.resolve import resolve
+from dreamer4.experiments.spec import load_spec
 from dreamer4.metrics.i3d import I3D_EXTRACTOR_ID
 
 CASCADE = REPO_ROOT / "ablations" / "cascade.yaml"
@@ -41,24 +44,25 @@ def _finite(x) -> bool:
 def test_rows_carry_finite_metrics_with_n_extractor_and_provenance(run):
     spec = load_spec(CASCADE)
     prot = M.PROTOCOLS["smoke"]
-    assert [r["row"]["id"] for r in run["records"]] == ROWS
-    for rid in ROWS:
-        rec = json.loads(result_path(run["root"] / "results", spec, "smoke", rid).read_text())
+    assert [(r["row"]["id"], r["seed"]) for r in run["records"]] == [(rid, s) for rid in ROWS for s in (0, 1)]
+    for rid, seed in ((rid, s) for rid in ROWS for s in (0, 1)):
+        rec = json.loads(seed_path(run["root"] / "results", spec, "smoke", rid, seed).read_text())
         m = rec["metrics"]
-        for key in ("train_step_s", "fps", "fvd", "train_step_s_spread", "fps_spread", "fvd_spread"):
+        for key in ("train_step_s", "fps", "fvd", "kvd", "train_step_s_spread", "fps_spread", "fvd_spread",
+                    "kvd_spread"):
             assert _finite(m[key]), (rid, key, m[key])
         assert m["train_step_s"] > 0 and m["fps"] > 0
-        assert m["fvd_chunks"] == prot.fvd_videos * M.video_frames(4) // 16 == 2
+        assert m["fvd_chunks"] == m["kvd_chunks"] == prot.fvd_videos * M.video_frames(4) // 16 == 2
         assert m["fvd_extractor"] == f"{I3D_EXTRACTOR_ID}:fp32"
         assert m["fvd_detail"]["ref_chunks"] == 4  # the smoke holdout: one 65-frame episode
         assert m["fps_detail"]["steps"] == rec["config"]["sampling"]["steps"] and m["fps_detail"]["decode"]
         assert m["threads"] == 1 and m["fps_detail"]["threads"] == 1 and m["device"] == "cpu"
-        assert m["train"]["steps"] == rec["config"]["train"]["steps"] == 4
+        assert m["train"]["steps"] == rec["config"]["train"]["steps"] == rec["row"]["train_steps"] > 2
         assert m["protocol"]["version"] == M.PROTOCOL_VERSION and m["protocol"]["fvd_videos"] == 2
         assert set(m["tokenizer"]) >= {"config_hash", "psnr", "checkpoint_sha256"}
         assert 0.0 <= m["bc_policy"]["holdout_accuracy"] <= 1.0
         assert rec["provenance"]["machine"] and rec["code_version"]["git_commit"] is not None
-    df, k4 = (json.loads(result_path(run["root"] / "results", spec, "smoke", r).read_text())["metrics"]
+    df, k4 = (json.loads(seed_path(run["root"] / "results", spec, "smoke", r, 0).read_text())["metrics"]
               for r in ("df", "k4"))
     assert df["train_step_detail"]["steps_by_len"] == {"8": 3}  # long-only schedule: every batch T2
     assert df["fps_detail"]["steps"] == 64 and k4["fps_detail"]["steps"] == 4
@@ -75,7 +79,7 @@ def test_table_renders_the_measured_rows(run, capsys):
 
 
 def test_rerun_skips_measured_rows_and_stages(run):
-    files = sorted((run["root"] / "results/ablations/smoke").glob("*.json"))
+    files = sorted((run["root"] / "results/ablations/smoke").glob("*/seed*.json"))
     before = {p: p.stat().st_mtime_ns for p in files}
     log: list[str] = []
     records = run_cascade("smoke", CASCADE, rows=ROWS, log=log.append, **run["kw"])
@@ -95,11 +99,11 @@ def test_shared_stages_reuse_their_outputs_and_the_bc_policy_is_deterministic(ru
     shared = {"dataset": Dataset.open(cfg.path(cfg.data_dir))}
     shared["tokenizer"] = M.tokenizer_stage(cfg, shared, work)
     assert ckpts[0].stat().st_mtime_ns == mtime  # current: not retrained
-    policy = M.bc_policy_stage(cfg, shared, work)  # loaded from its cache
+    policy = BC.bc_policy_stage(cfg, shared, work)  # loaded from its cache
     ds, A = shared["dataset"], policy.num_actions
-    examples = M._bc_examples(ds, ds.select("train"), shared["tokenizer"].latents_dir, A)
+    examples = BC._bc_examples(ds, ds.select("train"), shared["tokenizer"].latents_dir, A)
     prot = M.PROTOCOLS["smoke"]
-    fresh = [M.train_bc_policy(*examples, A, prot, cfg.seed) for _ in range(2)]
+    fresh = [BC.train_bc_policy(*examples, A, prot, cfg.seed) for _ in range(2)]
     for name, value in policy.state_dict().items():
         assert torch.equal(value, fresh[0].state_dict()[name]) and torch.equal(value, fresh[1].state_dict()[name])
     z = torch.from_numpy(examples[0][:3])
@@ -113,7 +117,7 @@ def test_sweep_spec_measures_every_point(run, tmp_path):
                     "base: {objective.shortcut: true}\n"
                     "sweep: {key: sampling.steps, values: [1, 2]}\n"
                     "rows:\n  - {id: shortcut_forcing, name: Shortcut forcing}\n")
-    (record,) = run_cascade("smoke", spec, **run["kw"], log=lambda s: None)
+    (record,) = run_cascade("smoke", spec, **run["kw"], log=lambda s: None)  # no `seeds:`: seed 0 only
     points = record["metrics"]["sweep"]
     assert [p["value"] for p in points] == [1, 2]
     assert [p["fps_detail"]["steps"] for p in points] == [1, 2]
@@ -137,3 +141,32 @@ def test_holdout_chunks_are_evenly_spread_whole_chunks():
     assert M.holdout_chunks(DS(), 100)[0] == [(0, 0), (0, 16), (1, 0), (1, 16), (1, 32), (1, 48)]
     assert [M.video_frames(c) for c in (4, 16, 32, 192)] == [16, 32, 64, 384]
     assert np.isclose(M._spread([1.0, 2.0, 3.0, 4.0, 5.0]), 2.0 / 1.349)
+
+
+TIMING = ("train_step_s", "fps", "fps_spread", "train_step_s_spread", "train_step_detail", "fps_detail", "train",
+          "fvd_detail", "tokenizer")
+
+
+def _untimed(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if k not in TIMING}
+
+
+def test_a_rerun_into_fresh_folders_is_bit_identical_apart_from_timings(run, tmp_path):
+    """Same config + seed + code on one machine ⇒ the same numbers: a fresh tokenizer, BC policy and
+    row (seed 1), all retrained from scratch in new folders, reproduce FVD/KVD and the weights exactly."""
+    fresh = dict(run["kw"], results_root=tmp_path / "results", work_dir=tmp_path / "work")
+    (again,) = run_cascade("smoke", CASCADE, rows=["df"], seeds=[1], log=lambda s: None, **fresh)
+    (first,) = [r for r in run["records"] if r["row"]["id"] == "df" and r["seed"] == 1]
+    assert _untimed(again["metrics"]) == _untimed(first["metrics"])
+    # the tokenizer was retrained from scratch: its holdout scores are bit-identical (its checkpoint file is
+    # not, since it records the run's wall time)
+    for key in ("psnr", "ssim", "lpips"):
+        assert again["metrics"]["tokenizer"][key] == first["metrics"]["tokenizer"][key]
+    assert again["metrics"]["train"]["holdout_loss"] == first["metrics"]["train"]["holdout_loss"]
+    assert again["config_hash"] == first["config_hash"]
+    # the suite's own reproducibility check: the fresh folder beside the first run's
+    from dreamer4.report.reproduce import compare
+
+    text, summary = compare(CASCADE, "smoke", tmp_path / "results", run["kw"]["results_root"], run["overrides"])
+    assert "| df | fvd |" in text and "| df | kvd |" in text and text.count("(bit-identical)") >= 2
+    assert summary["rows"] == 1 and not {"df.fvd", "df.kvd"} & set(summary["differ"])

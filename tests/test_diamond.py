@@ -13,6 +13,7 @@ from dreamer4.config import ConfigError, load_config
 from dreamer4.envs.tasks import AGENT_TASKS, Rung
 from dreamer4.experiments import diamond as D
 from dreamer4.experiments import diamond_report as R
+from dreamer4.experiments import diamond_spec as S
 
 TEX = Path("/work/shared/paper/dreamer4.tex")
 
@@ -27,7 +28,7 @@ def one_thread():
 
 
 def test_spec_rows_and_paper_numbers_match_the_tex():
-    spec = D.load_spec()
+    spec = S.load_spec()
     assert [r.name for r in spec.rows] == ["Random", "Contractor", "BC (notask)", "BC", "WM+BC (notask)", "WM+BC",
                                            "Dreamer 4"]
     assert spec.row("dreamer4").source == "wm_bc"
@@ -41,33 +42,33 @@ def test_spec_rows_and_paper_numbers_match_the_tex():
             cells = [c.strip() for c in line.rstrip("\\ ").split("&")]
             rows[cells[0]] = [None if c == "---" else float(re.sub(r"[^0-9.]", "", c.replace("\\o", "")))
                               for c in cells[1:]]
-        ours = {D.PAPER_NAMES[k]: v for k, v in spec.paper[which].items()}
+        ours = {S.PAPER_NAMES[k]: v for k, v in spec.paper[which].items()}
         assert list(ours) == list(rows), f"{which}: item order differs from {label}"
         assert ours == rows, f"{which}: numbers differ from {label}"
 
 
 def test_row_configs_compose_base_source_row_cli():
-    spec = D.load_spec()
-    c = D.row_config(spec, spec.row("bc_notask"), "smoke", ["agent.head_hidden=8"])
+    spec = S.load_spec()
+    c = S.row_config(spec, spec.row("bc_notask"), "smoke", ["agent.head_hidden=8"])
     assert (c.agent.world_model, c.agent.task_input, c.agent.relevant_frac, c.agent.head_hidden) == (False, "none", 1.0, 8)
-    c = D.row_config(spec, spec.row("dreamer4"), "smoke")
+    c = S.row_config(spec, spec.row("dreamer4"), "smoke")
     assert c.agent.world_model and c.agent.task_input == "onehot"
     # `profiles.small` (evaluation settings) reaches every row and the shared base; smoke has none
-    small = [D.row_config(spec, r, "small") for r in (None, *spec.rows)]
-    assert {c.diamond.episodes for c in small} == {64} and D.row_config(spec, None, "smoke").diamond.episodes == 2
+    small = [S.row_config(spec, r, "small") for r in (None, *spec.rows)]
+    assert {c.diamond.episodes for c in small} == {64} and S.row_config(spec, None, "smoke").diamond.episodes == 2
 
 
 def test_spec_errors_name_the_problem(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("version: 1\nrows:\n  - {id: x, name: X, kind: imagine, from: nope}\n")
     with pytest.raises(ConfigError, match="from"):
-        D.load_spec(bad)
+        S.load_spec(bad)
     bad.write_text("version: 1\nrowz: []\n")
     with pytest.raises(ConfigError, match="rowz"):
-        D.load_spec(bad)
+        S.load_spec(bad)
     bad.write_text("version: 1\nprofiles: {smal: {diamond.episodes: 4}}\nrows: []\n")
     with pytest.raises(ConfigError, match="profiles must map profile names"):
-        D.load_spec(bad)
+        S.load_spec(bad)
 
 
 # --------------------------------------------------------------------------- the episode loop
@@ -123,7 +124,7 @@ def test_harness_is_deterministic_and_worlds_are_shared_across_rows():
 
 def test_summary_and_claims_by_hand():
     def ep(log, table):
-        m = {name: None for name in D.PAPER_NAMES}
+        m = {name: None for name in S.PAPER_NAMES}
         m.update(log=log, crafting_table=table)
         return {"milestones": m, "length": 100, "died": False, "rung": 0}
 
@@ -177,12 +178,12 @@ def test_smoke_pipeline_end_to_end(tmp_path):
                  "diamond.episodes=2", "diamond.steps=10"]
     out = tmp_path / "results"
     report = D.run("smoke", overrides=overrides, out=out, progress=False)
-    ids = [r.id for r in D.load_spec().rows]
+    ids = [r.id for r in S.load_spec().rows]
     assert report["evaluated"] == sorted(ids) and report["rows"] == ids
     for rid in ids:
         rec = json.loads((out / f"{rid}.json").read_text())
         assert rec["config_hash"] and "git_commit" in rec["provenance"] and rec["protocol"]["episodes"] == 2
-        assert len(rec["episodes_detail"]) == 2 and set(rec["milestones"]) == set(D.PAPER_NAMES)
+        assert len(rec["episodes_detail"]) == 2 and set(rec["milestones"]) == set(S.PAPER_NAMES)
     for which in ("success", "timing"):
         for ext in ("md", "csv", "tex"):
             assert (out / f"{which}.{ext}").is_file()

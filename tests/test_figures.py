@@ -28,25 +28,34 @@ FIGURES = ("fig_nfe", "fig_actgen", "fig_rl", "fig_rlabl", "fig_openl")
 
 def write_cascade(root: Path) -> None:
     """`ablations` (every row) and `nfe` (two rows × the K sweep) at smoke."""
-    from dreamer4.experiments.cascade import check_metrics, make_record, result_path
-    from dreamer4.experiments.spec import load_spec, resolve
+    from dreamer4.experiments.cascade import check_metrics, make_record
+    from dreamer4.experiments.results import seed_path
+    from dreamer4.experiments.resolve import resolve
+    from dreamer4.experiments.spec import load_spec
 
     spec = load_spec(REPO_ROOT / "ablations" / "cascade.yaml")
     for i, row in enumerate(resolve(spec, PROFILE, check=False)):
-        m = {"train_step_s": 0.5 / (1 + i), "fps": 2.0 + 3 * i, "fvd": 900.0 / (1 + 0.2 * i), "fvd_chunks": 2,
-             "fvd_extractor": "i3d:fp32", "fps_spread": 0.1, "device": "cpu", "threads": 1,
-             "fps_detail": {"steps": row.config.sampling.steps, "device": "cpu", "threads": 1},
-             "train": {"params": 40_000 + 1000 * i}, "tokenizer": {"params": 25_000}}
-        check_metrics(m, spec, row)
-        atomic_write_json(result_path(root, spec, PROFILE, row.id), make_record(spec, PROFILE, row, m, 1.0))
+        for seed in row.seeds:
+            m = {"train_step_s": 0.5 / (1 + i), "fps": 2.0 + 3 * i + seed, "fvd": 900.0 / (1 + 0.2 * i) + seed,
+                 "fvd_chunks": 2, "fvd_extractor": "i3d:fp32", "kvd": 5.0 / (1 + i), "kvd_chunks": 2,
+                 "fps_spread": 0.1, "device": "cpu", "threads": 1,
+                 "fps_detail": {"steps": row.config.sampling.steps, "device": "cpu", "threads": 1},
+                 "train": {"params": 40_000 + 1000 * i}, "tokenizer": {"params": 25_000}}
+            seeded = row.at_seed(seed)
+            check_metrics(m, spec, seeded)
+            atomic_write_json(seed_path(root, spec, PROFILE, row.id, seed),
+                              make_record(spec, PROFILE, seeded, m, 1.0, seed=seed))
     spec = load_spec(REPO_ROOT / "ablations" / "nfe.yaml")
     for row in resolve(spec, PROFILE, check=False):
         shortcut = row.id == "shortcut_forcing"
-        sweep = [{"value": k, "fvd": (300 + 400 / k) if shortcut else (250 + 3000 / k), "fvd_spread": 20.0,
-                  "fvd_chunks": 2, "fvd_extractor": "i3d:fp32", "fps": 64.0 / k} for k in spec.sweep.values]
-        m = {"train_step_s": 0.3, "sweep": sweep}
-        check_metrics(m, spec, row)
-        atomic_write_json(result_path(root, spec, PROFILE, row.id), make_record(spec, PROFILE, row, m, 1.0))
+        for seed in row.seeds:
+            sweep = [{"value": k, "fvd": (300 + 400 / k) if shortcut else (250 + 3000 / k) + seed, "fvd_spread": 20.0,
+                      "fvd_chunks": 2, "fvd_extractor": "i3d:fp32", "fps": 64.0 / k} for k in spec.sweep.values]
+            m = {"train_step_s": 0.3, "sweep": sweep}
+            seeded = row.at_seed(seed)
+            check_metrics(m, spec, seeded)
+            atomic_write_json(seed_path(root, spec, PROFILE, row.id, seed),
+                              make_record(spec, PROFILE, seeded, m, 1.0, seed=seed))
 
 
 def _scene(rng, T: int, size: int = 32) -> np.ndarray:
@@ -69,7 +78,7 @@ def write_actgen(root: Path) -> None:
     generations are the recorded frames plus noise that shrinks with its labels (resolved gaps)."""
     from dreamer4.experiments import actgen as A
     from dreamer4.experiments.cascade import make_record, result_path
-    from dreamer4.experiments.windows import Windows, summarise
+    from dreamer4.experiments.windows import Windows, summarise  # actgen: one model per row
 
     spec = A.load_actgen_spec()
     protocol = spec.protocol_at(PROFILE)
@@ -115,10 +124,11 @@ def write_diamond(root: Path) -> None:
     from dreamer4.envs.tasks import MILESTONES
     from dreamer4.experiments import diamond as D
     from dreamer4.experiments import diamond_report as R
+    from dreamer4.experiments import diamond_spec as S
 
-    spec = D.load_spec()
+    spec = S.load_spec()
     more = ["diamond.episodes=40"]  # enough for intervals that say something in the figures
-    base = D.row_config(spec, None, PROFILE, more)
+    base = S.row_config(spec, None, PROFILE, more)
     d = base.diamond
     seeds = [d.seed + i for i in range(d.episodes)]
     skill = {"random": 0.2, "contractor": 0.95, "bc_notask": 0.5, "bc": 0.6, "wm_bc_notask": 0.65, "wm_bc": 0.75,
@@ -138,7 +148,7 @@ def write_diamond(root: Path) -> None:
                 ms[m.name] = t if alive else None
             episodes.append({"seed": s, "length": d.steps, "died": False, "milestones": ms, "achievements": {},
                              "prompts": [], "rung": 0, "ladder_finished": False})
-        cfg = D.row_config(spec, r, PROFILE, more)
+        cfg = S.row_config(spec, r, PROFILE, more)
         record = run_record(cfg, experiment="diamond")
         record.update({"row": r.id, "name": r.name, "kind": r.kind, "paper_column": r.paper, "spec": str(spec.path),
                        "spec_version": spec.version, "checkpoint": None, "checkpoint_sha256": None,
@@ -195,13 +205,13 @@ def test_missing_or_stale_input_names_the_command(results, tmp_path, capsys):
     import shutil
 
     shutil.copytree(results / "nfe", tmp_path / "stale" / "nfe")
-    path = tmp_path / "stale" / "nfe" / PROFILE / "diffusion_forcing.json"
-    rec = json.loads(path.read_text())
-    rec["config_hash"] = "0" * 12
-    path.write_text(json.dumps(rec))
+    for path in (tmp_path / "stale" / "nfe" / PROFILE / "diffusion_forcing").glob("seed*.json"):
+        rec = json.loads(path.read_text())
+        rec["config_hash"] = "0" * 12
+        path.write_text(json.dumps(rec))
     assert fig_nfe.main(["--profile", PROFILE, "--results", str(tmp_path / "stale"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert "diffusion_forcing.json not current (config changed" in err
+    assert "diffusion_forcing/seed0.json not current (seeds 0, 1: config changed" in err
     # frames that do not belong to the current result
     shutil.copytree(results / "actgen", tmp_path / "stale" / "actgen")
     side = tmp_path / "stale" / "actgen" / PROFILE / "frames" / "actions_0h.json"

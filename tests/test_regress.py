@@ -11,9 +11,12 @@ import pytest
 import torch
 
 from dreamer4.cli import main
+from dreamer4.experiments import fps as F
 from dreamer4.experiments import regress as R
 from dreamer4.experiments.cascade import Stage, make_record, result_path, run_cascade
-from dreamer4.experiments.spec import load_spec, resolve
+from dreamer4.experiments.results import seed_path
+from dreamer4.experiments.resolve import resolve
+from dreamer4.experiments.spec import load_spec
 from dreamer4.io import atomic_write_json
 
 PROFILE = "smoke"
@@ -26,7 +29,7 @@ def _measured(fps_normalized=0.5, **kw):
     """A `measure_fps`-shaped result (only what the gate reads)."""
     return {"gate": "fps", "fps_normalized": fps_normalized, "fps": 40.0, "reference_s": fps_normalized / 40.0,
             "profile": PROFILE, "steps": 4, "decode": True, "threads": 1, "device": "cpu",
-            "reference": dict(R.REFERENCE), "model_hash": "abc123", **kw}
+            "reference": dict(F.REFERENCE), "model_hash": "abc123", **kw}
 
 
 def _write_bench_json(path, info):
@@ -39,13 +42,13 @@ def _write_bench_json(path, info):
 
 
 def test_normalized_fps_brackets_each_repeat_with_the_reference_timings_around_it():
-    assert R.normalized_fps([10.0, 20.0], [0.1, 0.3, 0.1]) == pytest.approx([10 * 0.2, 20 * 0.2])
+    assert F.normalized_fps([10.0, 20.0], [0.1, 0.3, 0.1]) == pytest.approx([10 * 0.2, 20 * 0.2])
     # a machine twice as slow halves FPS and doubles the reference seconds: the number is unchanged
     fps, ref = [40.0, 44.0, 38.0], [0.010, 0.011, 0.012, 0.010]
-    slow = R.normalized_fps([f / 2 for f in fps], [2 * r for r in ref])
-    assert slow == pytest.approx(R.normalized_fps(fps, ref))
+    slow = F.normalized_fps([f / 2 for f in fps], [2 * r for r in ref])
+    assert slow == pytest.approx(F.normalized_fps(fps, ref))
     with pytest.raises(ValueError, match="bracketing"):
-        R.normalized_fps([1.0, 2.0], [0.1, 0.1])
+        F.normalized_fps([1.0, 2.0], [0.1, 0.1])
 
 
 def test_fps_gate_passes_on_its_baseline_and_within_tolerance_fails_on_a_planted_drop(tmp_path):
@@ -64,7 +67,7 @@ def test_fps_gate_passes_on_its_baseline_and_within_tolerance_fails_on_a_planted
 def test_fps_gate_refuses_a_baseline_made_for_other_inputs(tmp_path):
     baseline = R.read_fps_baseline(_write_bench_json(tmp_path / "b.json", _measured(0.5)))
     for change in ({"threads": 2}, {"model_hash": "other"}, {"steps": 2},
-                   {"reference": {**R.REFERENCE, "passes": 16}}):
+                   {"reference": {**F.REFERENCE, "passes": 16}}):
         gate = R.judge_fps(_measured(0.5, **change), baseline)
         assert gate.status == "missing" and gate.code == 2
         assert next(iter(change)) in gate.message and "make regress-baseline PROFILE=smoke" in gate.message
@@ -90,12 +93,12 @@ def test_fps_cli_exit_codes_and_missing_baseline_message(tmp_path, monkeypatch, 
 
 def test_measure_fps_runs_at_the_smoke_profile():
     threads = torch.get_num_threads()
-    m = R.measure_fps(PROFILE, prot=R.FPSProtocol(frames=1, repeats=2, ref_runs=1))
+    m = F.measure_fps(PROFILE, prot=F.FPSProtocol(frames=1, repeats=2, ref_runs=1))
     assert torch.get_num_threads() == threads  # restored
     assert m["fps"] > 0 and m["reference_s"] > 0 and m["steps"] == 4 and m["decode"] and m["threads"] == 1
     assert len(m["fps_repeats"]) == 2 and len(m["reference_s_repeats"]) == 3
     assert m["fps_normalized"] == pytest.approx(statistics.median(
-        R.normalized_fps(m["fps_repeats"], m["reference_s_repeats"])))
+        F.normalized_fps(m["fps_repeats"], m["reference_s_repeats"])))
     assert json.loads(json.dumps(m)) == m  # goes into pytest-benchmark's extra_info as is
     assert R.judge_fps(m, m).status == "pass"
 
@@ -106,12 +109,14 @@ def test_measure_fps_runs_at_the_smoke_profile():
 @pytest.fixture(scope="module")
 def final_row():
     spec = load_spec(R.CASCADE)
-    return spec, resolve(spec, PROFILE)[-1]
+    return spec, resolve(spec, PROFILE)[-1].at_seed(spec.seeds_at(PROFILE)[0])  # the gate reads the first seed
 
 
 def _result(root, spec, row, fvd, chunks=2):
-    metrics = {"train_step_s": 1.0, "fps": 10.0, "fvd": fvd, "fvd_chunks": chunks, "fvd_extractor": "i3d:test"}
-    atomic_write_json(result_path(root, spec, PROFILE, row.id), make_record(spec, PROFILE, row, metrics, 1.0))
+    metrics = {"train_step_s": 1.0, "fps": 10.0, "fvd": fvd, "fvd_chunks": chunks, "fvd_extractor": "i3d:test",
+               "kvd": 0.5, "kvd_chunks": chunks}
+    atomic_write_json(seed_path(root, spec, PROFILE, row.id, row.config.seed),
+                      make_record(spec, PROFILE, row, metrics, 1.0, seed=row.config.seed))
 
 
 def _baseline(root, spec, row, fvds, fields=None):
@@ -177,7 +182,7 @@ def test_baseline_fvd_measures_each_seed_apart_and_writes_mean_and_std(tmp_path,
     def measure(r, shared, out_dir):
         calls.append((r.config.seed, out_dir))
         return {"train_step_s": 1.0, "fps": 1.0, "fvd": 100.0 + 2 * r.config.seed, "fvd_chunks": 2,
-                "fvd_extractor": "i3d:test"}
+                "fvd_extractor": "i3d:test", "kvd": 0.1, "kvd_chunks": 2}
 
     stages = [Stage("probe", lambda cfg, shared, work: probes.append((cfg.seed, work)), ("seed",))]
     kw = dict(overrides=overrides, results_root=tmp_path / "results", measure=measure, stages=stages,
@@ -192,7 +197,7 @@ def test_baseline_fvd_measures_each_seed_apart_and_writes_mean_and_std(tmp_path,
     assert not result_path(tmp_path / "results", spec, PROFILE, row.id).exists()
     for k in range(3):
         seed_root = tmp_path / "results" / "ablations" / PROFILE / "seeds" / f"seed{k}"
-        assert result_path(seed_root, spec, PROFILE, row.id).is_file()
+        assert seed_path(seed_root, spec, PROFILE, row.id, k).is_file()
     assert [(s, o.parent) for s, o in calls] == [(k, tmp_path / "runs" / "regress" / f"seed{k}") for k in range(3)]
     # shared stages: the profile's seed, the main cascade's shared folder
     assert probes == [(0, tmp_path / "runs" / "shared")] * 3

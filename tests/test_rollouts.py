@@ -27,6 +27,27 @@ def test_bounded_error_rules():
     assert r["mse_second_quarter"] == pytest.approx(np.mean(plateau[4:8]))
 
 
+def test_a_collapse_to_the_mean_image_is_not_bounded():
+    """A blur to the data's mean frame has a low, flat MSE — the collapse criterion catches it."""
+    from dreamer4.experiments.rollouts import COLLAPSE_FACTOR, frame_statistics
+
+    rng = np.random.default_rng(0)
+    recorded = rng.integers(0, 256, (8, 4, 16, 16, 3)).astype(np.uint8)  # (windows, frames, H, W, 3)
+    mean_image = np.broadcast_to(recorded.mean(axis=(0, 1), keepdims=True), recorded.shape).round().astype(np.uint8)
+    flat = np.full(16, 0.03)  # well under an unrelated frame's error, not growing: passes the MSE rules
+    unrelated = np.full(16, 0.05)
+    ok = bounded_error(flat, unrelated, {"generated": frame_statistics(recorded), "recorded": frame_statistics(recorded)})
+    assert ok["bounded"] and not ok["collapsed"] and ok["frame_statistics"]["ratio"]["variance"] == pytest.approx(1.0)
+    bad = bounded_error(flat, unrelated, {"generated": frame_statistics(mean_image),
+                                          "recorded": frame_statistics(recorded)})
+    assert bad["collapsed"] and not bad["bounded"]
+    assert min(bad["frame_statistics"]["ratio"].values()) < COLLAPSE_FACTOR
+    # hand check of the statistics: a 2×2 frame [[0, 255], [255, 0]] in every channel
+    checker = np.array([[0, 255], [255, 0]], np.uint8)[None, :, :, None].repeat(3, axis=3)
+    st = frame_statistics(checker)
+    assert st["variance"] == pytest.approx(0.25) and st["high_freq"] == pytest.approx(1.0)
+
+
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
     """Synthetic 64×64 episodes → 4-step smoke tokenizer → latent cache → 4-step smoke dynamics."""

@@ -7,7 +7,8 @@ import pytest
 
 from dreamer4.cli import main
 from dreamer4.config import PROFILES, REPO_ROOT, load_config, merge
-from dreamer4.experiments.spec import SpecError, flatten, load_spec, resolve
+from dreamer4.experiments.resolve import flatten, resolve
+from dreamer4.experiments.spec import SpecError, load_spec
 
 CASCADE = REPO_ROOT / "ablations" / "cascade.yaml"
 NFE = REPO_ROOT / "ablations" / "nfe.yaml"
@@ -54,7 +55,7 @@ def resolved(request, cascade):
 
 
 def test_cascade_has_the_papers_rows(cascade):
-    assert cascade.version == 1 and cascade.experiment == "ablations"
+    assert cascade.version == 2 and cascade.experiment == "ablations"
     assert [r.name for r in cascade.rows] == PAPER_NAMES
     assert len(set(cascade.ids)) == 13
     assert all(set(r.paper) == {"train_step_s", "fps", "fvd"} for r in cascade.rows)
@@ -97,7 +98,8 @@ def test_rows_are_cumulative_and_change_only_what_they_name(resolved, cascade):
     profile, rows = resolved
     for spec_row, r, prev in zip(cascade.rows[1:], rows[1:], rows):
         assert r.parent == prev.id
-        assert r.diff and set(r.diff) <= set(spec_row.overrides), (r.id, r.diff)
+        # a row changes what it names, and (equal compute) the steps its FLOPs per step buy
+        assert r.diff and set(r.diff) - {"train.steps"} <= set(spec_row.overrides), (r.id, r.diff)
         # cumulative: everything else is the previous row's value
         a, b = flatten(prev.config), flatten(r.config)
         assert {k for k in a if a[k] != b[k]} == set(r.diff)
@@ -112,6 +114,8 @@ def test_the_last_row_is_the_profiles_final_design(resolved, cascade):
     overlay["sampling.steps"] = 4
     from dreamer4.experiments.spec import _nest
 
+    if profile in cascade.budget:  # the equal-compute budget sets the steps
+        overlay["train.steps"] = rows[-1].config.train.steps
     expect = merge(expect, _nest(overlay))
     assert rows[-1].config == expect, rows[-1].diff
 
@@ -245,17 +249,16 @@ def test_spec_show_exits_nonzero_on_unknown_key_and_bad_value(tmp_path, capsys):
 
 def test_cascade_long_extends_the_cascade_with_longer_training_only():
     """`extends`: the parent's rows, claims and paper numbers; `profiles` merged per key. So every
-    row of cascade_long differs from cascade's only in the training budget and recipe."""
+    row of cascade_long differs from cascade's only in its compute budget (4×), warmup and seeds."""
     long, base = load_spec(REPO_ROOT / "ablations" / "cascade_long.yaml"), load_spec(CASCADE)
     assert long.experiment == "ablations_long" and [r.id for r in long.rows] == [r.id for r in base.rows]
-    assert long.claims == base.claims
-    recipe = {"train.time_budget_s", "optim.lr", "loader.batch_size", "objective.bootstrap_frac"}
-    for a, b in zip(resolve(long, "small"), resolve(base, "small")):
+    assert long.claims == base.claims and long.budget["small"] == 4 * base.budget["small"]
+    assert long.seeds_at("small") == (0, 1, 2)
+    for a, b in zip(resolve(long, "small", check=False), resolve(base, "small", check=False)):
         fa, fb = flatten(a.config), flatten(b.config)
-        assert {k for k in fa if fa[k] != fb[k]} == recipe, a.id
-        assert a.config.train.time_budget_s == 4 * b.config.train.time_budget_s
-    smoke_long, smoke = resolve(long, "smoke"), resolve(base, "smoke")
-    assert [r.config for r in smoke_long] == [r.config for r in smoke]  # no smoke section: unchanged
+        assert {k for k in fa if fa[k] != fb[k]} == {"train.steps", "optim.warmup_steps"}, a.id
+        assert a.flops_per_step == b.flops_per_step
+        assert a.config.train.steps == int(4 * base.budget["small"] // a.flops_per_step)
 
 
 def test_extends_errors_name_the_file(tmp_path):

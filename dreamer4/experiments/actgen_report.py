@@ -1,7 +1,8 @@
 """The action-generalization table (`fig:actgen`'s numbers; `dreamer4 actgen table`) from the result
 files alone: relative scores with a paired bootstrap over windows, "not resolved at this scale" when
 the reference gap is within the evaluation noise, the paper's stated values beside ours.
-The experiment itself (spec, runner, protocol) is `dreamer4.experiments.actgen`; docs/actgen.md.
+The spec and the current-result rule are `dreamer4.experiments.actgen_spec`, the runner that writes
+the result files `dreamer4.experiments.actgen` (never imported here); docs/actgen.md.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Iterable
 import numpy as np
 
 from dreamer4.data.episodes import DOMAINS
-from dreamer4.experiments.actgen import (
+from dreamer4.experiments.actgen_spec import (
     METRICS,
     SPEC_PATH,
     TOTAL_HOURS,

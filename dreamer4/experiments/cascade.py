@@ -15,13 +15,16 @@ resume; a config change gets a fresh folder). The metrics the tables expect are 
 and `check_metrics`; for the cascade: `train_step_s`, `fps`, `fvd`, `fvd_chunks` (N),
 `fvd_extractor`, optional `<metric>_spread` (one-sigma-like absolute spread, used by the claims).
 
-Per row the runner writes `results/<experiment>/<profile>/<row id>.json` atomically: the metrics,
-`run_record(cfg)` (resolved config, its hash, provenance: git commit, versions, machine), the spec
-version and the row's diff. A row is skipped when its file holds the same config hash, spec version
-and sweep; so a rerun after an interruption resumes at the first unfinished row, and editing one
-row re-measures it and every row after it (their configs changed too, the cascade is cumulative).
-Before each row the RNGs are seeded from `config.seed`, so a resumed run measures what an
-uninterrupted one would have.
+Every row runs at each of the spec's seeds (`seeds:`; `ResolvedRow.at_seed`: model init, objective
+noise, data order and generation noise all follow the seed, so rows at one seed are paired). Per
+(row, seed) the runner writes `results/<experiment>/<profile>/<row id>/seed<s>.json` atomically
+(`dreamer4.experiments.results`): the metrics, `run_record(cfg)` (resolved config, its hash,
+provenance: git commit, versions, machine, precision), the spec version, the row's diff and its
+FLOP-derived step count. A (row, seed) is skipped when its file holds the same config hash, spec
+version and sweep; so a rerun after an interruption resumes at the first unfinished pair, and
+editing one row re-measures it and every row after it (their configs changed too, the cascade is
+cumulative). Before each pair the RNGs are seeded from its seed, so a resumed run measures what an
+uninterrupted one would have, bit for bit on the same machine (timings apart).
 
 The default `measure` and the unimplemented shared stages are placeholders that fail before any
 work is done, naming what provides them.
@@ -29,7 +32,6 @@ work is done, naming what provides them.
 
 from __future__ import annotations
 
-import math
 import random
 import sys
 import time
@@ -37,12 +39,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from dreamer4.config import REPO_ROOT, Config
+from dreamer4.config import Config
 from dreamer4.records import run_record
-from dreamer4.experiments.spec import ResolvedRow, Spec, flatten, load_spec, resolve, select
+from dreamer4.experiments.results import (RESULT_FORMAT, finite, load_results, read_result, result_path,
+                                          results_dir, seed_path, spec_relpath, staleness, sweep_record)
+from dreamer4.experiments.resolve import flatten, resolve, select
+from dreamer4.experiments.spec import ResolvedRow, Spec, SpecError, load_spec
 from dreamer4.io import atomic_write_json
 
-RESULT_FORMAT = 1  # bump when the result file layout changes
+# Re-exported for the runners that share the result layout (actgen, regress).
+__all__ = ["run_cascade", "make_record", "load_results", "read_result", "result_path", "results_dir", "seed_path",
+           "staleness", "spec_relpath", "RESULT_FORMAT"]
 MEASURE_ISSUE = "the cascade measurement issue (lead / dynamics engineer)"
 
 Measure = Callable[[ResolvedRow, dict, Path], dict]
@@ -100,14 +107,14 @@ def _dataset(cfg: Config, shared: dict, work_dir: Path):
 _DATA = ("seed", "data_dir", "env", "contractor", "collect")
 
 
-def _lazy(name: str):
-    """`dreamer4.experiments.measure.<name>`, imported on first call (it pulls in torch; `cascade table`
+def _lazy(name: str, module: str = "measure"):
+    """`dreamer4.experiments.<module>.<name>`, imported on first call (it pulls in torch; `cascade table`
     and `spec show` stay light)."""
 
     def run(*args):
-        from dreamer4.experiments import measure
+        import importlib
 
-        return getattr(measure, name)(*args)
+        return getattr(importlib.import_module(f"dreamer4.experiments.{module}"), name)(*args)
 
     run.__name__ = run.__qualname__ = name
     return run
@@ -116,7 +123,7 @@ def _lazy(name: str):
 DEFAULT_STAGES: tuple[Stage, ...] = (
     Stage("dataset", _dataset, _DATA),
     Stage("tokenizer", _lazy("tokenizer_stage"), _DATA + ("tokenizer",)),
-    Stage("bc_policy", _lazy("bc_policy_stage"), _DATA + ("tokenizer", "dynamics.action_space")),
+    Stage("bc_policy", _lazy("bc_policy_stage", module="bc_policy"), _DATA + ("tokenizer", "dynamics.action_space")),
     Stage("fvd_reference", _lazy("fvd_reference_stage"), _DATA),
 )
 DEFAULT_MEASURE: Measure = _lazy("measure")
@@ -142,58 +149,18 @@ def _check_sections(stages: Iterable[Stage], rows: list[ResolvedRow]) -> None:
 # --------------------------------------------------------------------------- results
 
 
-def results_dir(results_root: str | Path, spec: Spec, profile: str) -> Path:
-    return Path(results_root) / spec.experiment / profile
-
-
-def result_path(results_root: str | Path, spec: Spec, profile: str, row_id: str) -> Path:
-    return results_dir(results_root, spec, profile) / f"{row_id}.json"
-
-
-def read_result(path: Path) -> dict | None:
-    """A result file's content, or None if it is missing or unreadable (a reader never trusts a
-    half-written file; writes are atomic, so this is only a hand-edited or foreign file)."""
-    import json
-
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
-
-
-def staleness(record: dict | None, row: ResolvedRow, spec: Spec) -> str | None:
-    """None if `record` is a current result of `row`; else why not (for logs and table notes)."""
-    if record is None:
-        return "no result"
-    if record.get("result_format") != RESULT_FORMAT:
-        return f"result format {record.get('result_format')} ≠ {RESULT_FORMAT}"
-    if record.get("spec", {}).get("version") != spec.version:
-        return f"spec version {record.get('spec', {}).get('version')} ≠ {spec.version}"
-    if record.get("config_hash") != row.config_hash:
-        return f"config changed ({record.get('config_hash')} → {row.config_hash})"
-    sweep = {"key": spec.sweep.key, "values": list(spec.sweep.values)} if spec.sweep else None
-    if record.get("sweep") != sweep:
-        return "sweep changed"
-    if not isinstance(record.get("metrics"), dict):
-        return "no metrics"
-    return None
-
-
-def _finite(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _check_point(m: Any, metrics: tuple[str, ...], where: str) -> None:
     if not isinstance(m, dict):
         raise MeasureError(f"{where}: metrics must be a dict, got {type(m).__name__}")
     for key in metrics:
-        if not _finite(m.get(key)):
+        if not finite(m.get(key)):
             raise MeasureError(f"{where}: metric {key!r} must be a finite number, got {m.get(key)!r} "
                                f"(required: {', '.join(metrics)})")
         spread = m.get(f"{key}_spread")
-        if spread is not None and not (_finite(spread) and spread >= 0):
+        if spread is not None and not (finite(spread) and spread >= 0):
             raise MeasureError(f"{where}: {key}_spread must be a finite number ≥ 0, got {spread!r}")
+    if "kvd" in metrics and not isinstance(m.get("kvd_chunks"), int):
+        raise MeasureError(f"{where}: 'kvd_chunks' (N) must be an int, got {m.get('kvd_chunks')!r}")
     if "fvd" in metrics:
         n = m.get("fvd_chunks")
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
@@ -206,7 +173,7 @@ def _check_point(m: Any, metrics: tuple[str, ...], where: str) -> None:
 
 def check_metrics(metrics: Any, spec: Spec, row: ResolvedRow) -> None:
     """What the tables need from a measure (see the module docstring and docs/cascade.md)."""
-    where = f"measure of row {row.id!r}"
+    where = f"measure of row {row.id!r} at seed {row.config.seed}"
     if not spec.sweep:
         _check_point(metrics, spec.metrics, where)
         return
@@ -220,15 +187,9 @@ def check_metrics(metrics: Any, spec: Spec, row: ResolvedRow) -> None:
         _check_point(point, spec.metrics, f"{where} at {spec.sweep.key}={point['value']}")
 
 
-def spec_relpath(path: Path) -> str:
-    """`path` relative to the repository when inside it (as recorded in result files)."""
-    try:
-        return str(path.resolve().relative_to(REPO_ROOT))
-    except ValueError:
-        return str(path)
-
-
-def make_record(spec: Spec, profile: str, row: ResolvedRow, metrics: dict, wall_s: float) -> dict:
+def make_record(spec: Spec, profile: str, row: ResolvedRow, metrics: dict, wall_s: float,
+                seed: int | None = None) -> dict:
+    """The result file of `row` (already at `seed`): metrics, spec, row diff and the standard header."""
     header = run_record(row.config)
     prov = header["provenance"]
     return {
@@ -236,29 +197,17 @@ def make_record(spec: Spec, profile: str, row: ResolvedRow, metrics: dict, wall_
         "experiment": spec.experiment,
         "spec": {"path": spec_relpath(spec.path), "version": spec.version},
         "profile": profile,
+        "seed": seed,
         "row": {"id": row.id, "name": row.name, "index": row.index, "parent": row.parent,
-                "diff": {k: [a, b] for k, (a, b) in row.diff.items()}, "model": row.model},
-        "sweep": {"key": spec.sweep.key, "values": list(spec.sweep.values)} if spec.sweep else None,
+                "diff": {k: [a, b] for k, (a, b) in row.diff.items()}, "model": row.model,
+                "flops_per_step": row.flops_per_step, "train_steps": row.config.train.steps},
+        "sweep": sweep_record(spec),
         "metrics": metrics,
         "paper": row.paper,
         "wall_s": wall_s,
         "code_version": {"git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty")},
         **header,
     }
-
-
-def load_results(spec: Spec, profile: str, rows: list[ResolvedRow], results_root: str | Path = "results"
-                 ) -> tuple[dict[str, dict], dict[str, str]]:
-    """({row id: current record}, {row id: why it has none}) for the tables."""
-    current, missing = {}, {}
-    for row in rows:
-        record = read_result(result_path(results_root, spec, profile, row.id))
-        why = staleness(record, row, spec)
-        if why is None:
-            current[row.id] = record
-        else:
-            missing[row.id] = why
-    return current, missing
 
 
 # --------------------------------------------------------------------------- progress
@@ -336,61 +285,111 @@ def run_cascade(
     overrides: Iterable[str] = (),
     results_root: str | Path = "results",
     work_dir: str | Path | None = None,
+    seeds: Iterable[int] | None = None,
+    any_seeds: bool = False,
+    prepare_only: bool = False,
     log: Callable[[str], None] = _stderr,
 ) -> list[dict]:
-    """Measure every (selected) row of the spec at profile `cfg_profile` that has no current
-    result; return all selected rows' records in spec order. `overrides`: dotted config overrides
-    applied to the profile config before the spec. `work_dir`: folder for the shared stages and the
-    rows' work folders (default `runs/<profile>/<experiment>`). `measure` / `stages` None = the
-    module's `DEFAULT_MEASURE` / `DEFAULT_STAGES`, looked up at call time."""
+    """Measure every (selected) row × seed of the spec at profile `cfg_profile` that has no current
+    result; return the selected (row, seed) records in spec order, seeds inner. `overrides`: dotted
+    config overrides applied to the profile config before the spec. `seeds`: a subset of the spec's
+    seeds (None = all; `--jobs` runs seed groups in parallel processes). `work_dir`: folder for the
+    shared stages and the rows' work folders (default `runs/<profile>/<experiment>`). `measure` /
+    `stages` None = the module's `DEFAULT_MEASURE` / `DEFAULT_STAGES`, looked up at call time.
+
+    The shared stages run once, with the first row's config at the spec's *first* seed whichever seeds
+    are being run, so every seed of every row uses the same tokenizer, BC policy and FVD reference.
+    `prepare_only`: run the shared stages (if any pair needs measuring) and return nothing.
+    `any_seeds`: allow seeds outside the spec's (the FVD regression baseline's own seeds)."""
     spec = load_spec(spec_path)
     measure = DEFAULT_MEASURE if measure is None else measure
     stages = tuple(DEFAULT_STAGES if stages is None else stages)
     resolved = resolve(spec, cfg_profile, overrides)
     chosen = select(resolved, rows)
+    all_seeds = spec.seeds_at(cfg_profile)
+    run_seeds = all_seeds if seeds is None else tuple(seeds)
+    unknown = [s for s in run_seeds if s not in all_seeds]
+    if unknown and not any_seeds:
+        raise SpecError(f"{spec.path}: seeds {unknown} are not among the spec's seeds {list(all_seeds)} at "
+                        f"profile {cfg_profile!r}")
     label = f"{spec.experiment}/{cfg_profile}"
-    records: dict[str, dict] = {}
-    todo = []
+    records: dict[tuple[str, int], dict] = {}
+    todo: list[tuple[ResolvedRow, int]] = []
     for row in chosen:
-        record = read_result(result_path(results_root, spec, cfg_profile, row.id))
-        why = staleness(record, row, spec)
-        if why is None:
-            records[row.id] = record
-            log(f"[{label}] row {row.id}: current result kept (config {row.config_hash}, spec v{spec.version})")
-        else:
-            todo.append(row)
-            if record is not None:
-                log(f"[{label}] row {row.id}: will re-measure ({why})")
+        for seed in run_seeds:
+            record = read_result(seed_path(results_root, spec, cfg_profile, row.id, seed))
+            why = staleness(record, row.at_seed(seed), spec)
+            if why is None:
+                records[row.id, seed] = record
+                log(f"[{label}] row {row.id} seed {seed}: current result kept (config "
+                    f"{row.at_seed(seed).config_hash}, spec v{spec.version})")
+            else:
+                todo.append((row, seed))
+                if record is not None:
+                    log(f"[{label}] row {row.id} seed {seed}: will re-measure ({why})")
+    order = [(r.id, s) for r in chosen for s in run_seeds]
     if not todo:
-        log(f"[{label}] nothing to do: {len(chosen)} rows have current results")
-        return [records[r.id] for r in chosen]
+        log(f"[{label}] nothing to do: {len(order)} (row, seed) pairs have current results")
+        return [] if prepare_only else [records[k] for k in order]
 
     missing = _placeholders(measure, stages)
     if missing:
         raise NotImplementedError("cannot run the cascade yet:\n  - " + "\n  - ".join(missing))
-    _check_sections(stages, todo)
-    runs = todo[0].config.path(todo[0].config.runs_dir)
+    for seed in run_seeds:
+        _check_sections(stages, [r.at_seed(seed) for r, s in todo if s == seed] or [todo[0][0]])
+    # the shared stages' seed: the spec's first, or (seeds outside the spec, e.g. the FVD baseline's) the first run
+    first = todo[0][0].at_seed(run_seeds[0] if any_seeds else all_seeds[0])
+    runs = first.config.path(first.config.runs_dir)
     root = Path(work_dir) if work_dir is not None else runs / spec.experiment
     # One shared folder per profile: every spec (cascade, nfe) reuses the same tokenizer, latents, BC
     # policy and FVD statistics — each stage names its outputs by the hash of what it depends on.
     shared_dir = root / "shared" if work_dir is not None else runs / "shared"
     progress = Progress(label, len(todo), log)
-    log(f"[{label}] {len(todo)} of {len(chosen)} rows to measure: {', '.join(r.id for r in todo)}")
+    log(f"[{label}] {len(todo)} of {len(order)} (row, seed) pairs to measure: "
+        f"{', '.join(f'{r.id}@{s}' for r, s in todo)}")
 
     shared: dict = {"progress": progress}
     for stage in stages:
         progress(f"stage {stage.name}")
-        shared[stage.name] = stage.run(todo[0].config, shared, shared_dir)
+        shared[stage.name] = stage.run(first.config, shared, shared_dir)
+    if prepare_only:
+        return []
 
-    for k, row in enumerate(todo):
-        progress.start_row(row, f"{k + 1}/{len(todo)}")
-        _seed(row.config.seed)
+    for k, (row, seed) in enumerate(todo):
+        seeded = row.at_seed(seed)
+        progress.start_row(seeded, f"{k + 1}/{len(todo)} seed {seed}")
+        _seed(seeded.config.seed)
         t0 = time.perf_counter()
-        metrics = measure(row, shared, root / f"{row.id}-{row.config_hash}")
+        metrics = measure(seeded, shared, root / f"{row.id}-{seeded.config_hash}")
         wall = time.perf_counter() - t0
-        check_metrics(metrics, spec, row)
-        record = make_record(spec, cfg_profile, row, metrics, wall)
-        atomic_write_json(result_path(results_root, spec, cfg_profile, row.id), record)
-        records[row.id] = record
+        check_metrics(metrics, spec, seeded)
+        record = make_record(spec, cfg_profile, seeded, metrics, wall, seed=seed)
+        atomic_write_json(seed_path(results_root, spec, cfg_profile, row.id, seed), record)
+        records[row.id, seed] = record
         progress.end_row()
-    return [records[r.id] for r in chosen]
+    return [records[k] for k in order]
+
+
+def seed_groups(seeds: tuple[int, ...], jobs: int) -> list[tuple[int, ...]]:
+    """Seeds dealt round-robin to `jobs` processes (fewer when there are fewer seeds)."""
+    jobs = max(1, min(jobs, len(seeds)))
+    return [tuple(seeds[i::jobs]) for i in range(jobs)]
+
+
+def run_parallel(argv: list[str], seeds: tuple[int, ...], jobs: int, log: Callable[[str], None] = _stderr) -> None:
+    """Measure seed groups in `jobs` processes at once (`dreamer4 cascade run --jobs N`): each runs
+    `python -m dreamer4 <argv> --seeds <its group>`; the caller has run the shared stages first, so
+    the processes only load them. One process per core at one thread each is what a 2-core machine
+    sustains (a third slows every one)."""
+    import subprocess
+
+    groups = seed_groups(seeds, jobs)
+    procs = []
+    for group in groups:
+        cmd = [sys.executable, "-m", "dreamer4", *argv, "--seeds", *map(str, group)]
+        log(f"[cascade] job seeds {', '.join(map(str, group))}: {' '.join(cmd[2:])}")
+        procs.append(subprocess.Popen(cmd))
+    failed = [(g, p.wait()) for g, p in zip(groups, procs)]
+    bad = [f"seeds {list(g)} exited {rc}" for g, rc in failed if rc]
+    if bad:
+        raise MeasureError("parallel cascade jobs failed: " + "; ".join(bad))

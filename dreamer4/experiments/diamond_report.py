@@ -1,8 +1,8 @@
-"""Tables and claims of the offline diamond challenge (`dreamer4.experiments.diamond`): the
+"""Tables and claims of the offline diamond challenge (run by `dreamer4.experiments.diamond`): the
 layouts of `tab:rl_success` / `tab:rl_timing` beside the paper's columns, and the §4.1 claims
 checked on per-episode results (z = difference / standard error; > 2 reproduced, < −2
-contradicted). Reads only result records; `write_tables` writes success.*, timing.*,
-claims.json and diamond.md."""
+contradicted). Reads only result records and the spec (`dreamer4.experiments.diamond_spec`), never
+the runner; `write_tables` writes success.*, timing.*, claims.json and diamond.md."""
 
 from __future__ import annotations
 
@@ -10,21 +10,13 @@ import math
 import re
 import statistics
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 from dreamer4.config import Config
 from dreamer4.envs.tasks import MILESTONES
+from dreamer4.experiments.diamond_spec import PAPER_NAMES, Spec
 from dreamer4.io import atomic_write_json, atomic_write_text
 from dreamer4.report.tables import DASH, Table, tex_escape, to_csv, to_markdown
-
-if TYPE_CHECKING:
-    from dreamer4.experiments.diamond import Spec
-
-PAPER_NAMES = {"log": "Log", "planks": "Planks", "crafting_table": "Crafting table", "stick": "Stick",
-               "wooden_pickaxe": "Wooden pickaxe", "cobblestone": "Cobblestone", "stone_pickaxe": "Stone pickaxe",
-               "iron_ore": "Iron ore", "furnace": "Furnace", "iron_ingot": "Iron ingot",
-               "iron_pickaxe": "Iron pickaxe", "diamond": "Diamond"}
-MAPPED = {m.name: m.achievement for m in MILESTONES if m.mapped}
 
 
 def slug(name: str) -> str:

@@ -4,9 +4,8 @@
 Shared stages (each computed once per `cascade run`, skipped when its outputs are current):
 - `tokenizer_stage`: `train_tokenizer` (resumable) then `encode_dataset` (the latent cache), in
   `<work>/tokenizer-<hash>` and `<work>/latents-<hash>`; hash = the tokenizer run's config.
-- `bc_policy_stage`: ONE behavioural-cloning policy shared by every row, the FVD protocol's "fixed
-  BC policy": an MLP from a frame's tokenizer latent (and the action that led to it) to the next
-  action, trained with cross-entropy on the dataset's actions; deterministic given the seed.
+- `bc_policy_stage` (dreamer4.experiments.bc_policy): ONE behavioural-cloning policy shared by every
+  row, the FVD protocol's "fixed BC policy" (an MLP from a frame's tokenizer latent to the next action).
 - `fvd_reference_stage`: I3D statistics of 16-frame holdout chunks (`holdout_stats`: cached on disk,
   keyed by the holdout's checksum, the chunking and the extractor id), and the extractor itself.
 
@@ -21,14 +20,12 @@ row's budget), then per evaluation point (the row itself, or each `row.sweep` po
 
 Choices (why):
 - The tokenizer's run config holds only what it reads (`tokenizer_config`): data, tokenizer, optimizer,
-  loop settings, with the *profile's* `train.steps` / `train.time_budget_s` (the spec's per-row
-  budget is the dynamics rows'). So neither a row's design nor an unrelated profile section retrains it.
+  loop settings, with the *profile's* `train.steps` (the spec's per-row budget is the dynamics rows').
+  So neither a row's design nor an unrelated profile section retrains it; its folder is keyed by that
+  config's hash and the dataset's manifest checksum (where the data lives is not part of the hash).
 - The speed numbers (`train_step_s`, `fps`) come with spreads (IQR/1.35 of the timed steps, the std of
   the FPS repeats) that the claims use; they are measured in the row's own moment, so on a shared
   machine compare them with care (docs/cascade.md "Measurement").
-- The BC policy is written here rather than taken from `dreamer4.agent`: the agent's BC
-  (`agent.world_model=false`) is a task-conditioned transformer that acts from pixels, so it would
-  re-encode every decoded frame and need a task; this one reads the generated latent directly.
 - Every row generates from the same seeds (noise and policy draws): common random numbers, so rows
   differ by their model, not by luck of the draw.
 - Sizes that are not config fields (FVD N, repeats, BC steps) are per-profile `PROTOCOLS` here;
@@ -41,7 +38,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import math
 import statistics
@@ -55,7 +51,6 @@ import torch
 from torch import nn
 
 from dreamer4.config import Config, LoaderConfig, OptimConfig, config_hash, load_config
-from dreamer4.io import atomic_write_bytes
 from dreamer4.metrics.fvd import CLIP_LEN
 
 if TYPE_CHECKING:
@@ -149,12 +144,12 @@ class TokenizerArtifacts:
 def tokenizer_config(cfg: Config) -> Config:
     """The tokenizer run's config: only what the tokenizer reads, so that nothing else (a row's design,
     another profile section) retrains it. From `cfg`: seed, folders, the data sections, `tokenizer`,
-    `optim`, the loader's seed and the loop settings (precision, threads, …), except `train.steps` and
-    `train.time_budget_s`, which are the profile's own (the spec's budget is the dynamics rows').
-    Every other section keeps its defaults. See the module docstring."""
+    `optim`, the loader's seed and the loop settings (precision, threads, …), except `train.steps`,
+    which is the profile's own (the spec's budget is the dynamics rows'), and `optim.warmup_steps`,
+    the profile's too. Every other section keeps its defaults. See the module docstring."""
     profile = load_config(cfg.profile)
-    train = dataclasses.replace(cfg.train, steps=profile.train.steps, time_budget_s=profile.train.time_budget_s)
-    optim = cfg.optim
+    train = dataclasses.replace(cfg.train, steps=profile.train.steps)
+    optim = dataclasses.replace(cfg.optim, warmup_steps=profile.optim.warmup_steps)
     if cfg.tokenizer.lr is not None:  # the tokenizer trains at its own lr: optim.lr is the dynamics'
         optim = dataclasses.replace(optim, lr=OptimConfig().lr)  # so a dynamics recipe keeps the tokenizer
     return Config(profile=cfg.profile, seed=cfg.seed, data_dir=cfg.data_dir, runs_dir=cfg.runs_dir, env=cfg.env,
@@ -176,10 +171,14 @@ def tokenizer_stage(cfg: Config, shared: dict, work_dir: Path) -> TokenizerArtif
     from dreamer4.train.tokenizer import train_tokenizer
 
     _set_threads(cfg)
+    from dreamer4.data.episodes import Dataset
+
     tcfg = tokenizer_config(cfg)
-    h = config_hash(tcfg)
-    run_dir, latents = Path(work_dir) / f"tokenizer-{h}", Path(work_dir) / f"latents-{h}"
     data_dir = Path(shared["dataset"].root)
+    data_id = dataset_checksum(Dataset.open(data_dir))
+    h = config_hash(tcfg)
+    key = f"{h}-{str(data_id)[:8]}"  # the config and the data it reads, wherever that data lives
+    run_dir, latents = Path(work_dir) / f"tokenizer-{key}", Path(work_dir) / f"latents-{key}"
     record = _current(run_dir / "results.json", h)
     if record is None or not (run_dir / "checkpoints" / "last.pt").is_file():
         record = train_tokenizer(tcfg, run_dir=run_dir, data_dir=data_dir)  # resumes from its checkpoint
@@ -193,137 +192,23 @@ def tokenizer_stage(cfg: Config, shared: dict, work_dir: Path) -> TokenizerArtif
     return TokenizerArtifacts(run_dir, latents, data_dir, h, tok.requires_grad_(False), summary)
 
 
-# --------------------------------------------------------------------------- BC policy
-
-
-class BCPolicy(nn.Module):
-    """π(a_{t+1} | z_t, a_t): an MLP over one frame's latent (N_b·D_b) and the one-hot action that led
-    to it (slot A = none, for a generated start frame and an episode's reset frame)."""
-
-    def __init__(self, latent_shape: tuple[int, int], num_actions: int, hidden: int):
-        super().__init__()
-        self.latent_shape, self.num_actions = tuple(latent_shape), num_actions
-        n = latent_shape[0] * latent_shape[1]
-        self.net = nn.Sequential(nn.Linear(n + num_actions + 1, hidden), nn.SiLU(), nn.Linear(hidden, hidden),
-                                 nn.SiLU(), nn.Linear(hidden, num_actions))
-
-    def forward(self, z: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
-        """z (B, N_b, D_b), prev (B,) in [0, A] (A = none) → logits (B, A)."""
-        assert z.shape[1:] == self.latent_shape, f"latents {tuple(z.shape)} ≠ (B, *{self.latent_shape})"
-        onehot = nn.functional.one_hot(prev, self.num_actions + 1).to(z.dtype)
-        return self.net(torch.cat([z.flatten(1), onehot], dim=1))
-
-    def actor(self, batch_size: int, generator: torch.Generator):
-        """A sampler policy callback `(latent (B, N_b, D_b), t) -> action (B,)` for one batch of videos:
-        samples from π with `generator`, remembering each chosen action as the next frame's a_t."""
-        prev = torch.full((batch_size,), self.num_actions, dtype=torch.long)
-
-        @torch.inference_mode()
-        def act(z: torch.Tensor, t: int) -> torch.Tensor:
-            nonlocal prev
-            probs = self(z.float().cpu(), prev).softmax(-1)
-            prev = torch.multinomial(probs, 1, generator=generator)[:, 0]
-            return prev.to(z.device)
-
-        return act
-
-
-def _bc_examples(ds, infos, latents_dir: Path, num_actions: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(z_t, a_t, a_{t+1}) for every transition of the episodes; a_t = none at the reset frame."""
-    from dreamer4.train.dynamics import latent_file
-
-    zs, prevs, nexts = [], [], []
-    for info in infos:
-        z = np.load(latent_file(latents_dir, info.file))
-        action = ds.read(info).action.astype(np.int64)  # action[t] led to frame t; action[0] is the reset
-        prev = action[:-1].copy()
-        prev[0] = num_actions
-        zs.append(z[:-1])
-        prevs.append(prev)
-        nexts.append(action[1:])
-    return np.concatenate(zs), np.concatenate(prevs), np.concatenate(nexts)
-
-
-def train_bc_policy(z: np.ndarray, prev: np.ndarray, target: np.ndarray, num_actions: int, prot: Protocol,
-                    seed: int) -> BCPolicy:
-    """Cross-entropy on uniformly drawn transitions; fp32, seeded (same inputs + seed → same weights)."""
-    torch.manual_seed(seed)
-    policy = BCPolicy(z.shape[1:], num_actions, prot.bc_hidden)
-    opt = torch.optim.AdamW(policy.parameters(), lr=prot.bc_lr, weight_decay=0.01)
-    rng = np.random.default_rng(seed)
-    zt, pt, tt = torch.from_numpy(z).float(), torch.from_numpy(prev), torch.from_numpy(target)
-    for step in range(prot.bc_steps):
-        idx = torch.from_numpy(rng.integers(len(zt), size=prot.bc_batch))
-        for group in opt.param_groups:  # cosine to 10%
-            group["lr"] = prot.bc_lr * (0.1 + 0.45 * (1 + math.cos(math.pi * step / prot.bc_steps)))
-        loss = nn.functional.cross_entropy(policy(zt[idx], pt[idx]), tt[idx])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-    return policy.eval().requires_grad_(False)
-
-
-@torch.no_grad()
-def _bc_eval(policy: BCPolicy, z: np.ndarray, prev: np.ndarray, target: np.ndarray) -> dict:
-    logits = policy(torch.from_numpy(z).float(), torch.from_numpy(prev))
-    t = torch.from_numpy(target)
-    counts = np.bincount(target, minlength=policy.num_actions)
-    return {"accuracy": float((logits.argmax(-1) == t).float().mean()),
-            "nll": float(nn.functional.cross_entropy(logits, t)),
-            "majority_accuracy": float(counts.max() / counts.sum()), "transitions": int(len(target))}
-
-
-def bc_policy_stage(cfg: Config, shared: dict, work_dir: Path) -> BCPolicy:
-    """Train (or load) the shared BC policy; `policy.info` holds its provenance and holdout accuracy."""
-    from dreamer4.actions import get_action_space
-    from dreamer4.data.episodes import Dataset
-
-    _set_threads(cfg)
-    space = get_action_space(cfg.dynamics.action_space)
-    if len(space.components) != 1 or space.components[0].kind != "categorical":
-        raise NotImplementedError(f"the cascade's BC policy acts in one categorical action component; "
-                                  f"action space {space.name!r} has {[c.name for c in space.components]}")
-    A = space.components[0].size
-    tok: TokenizerArtifacts = shared["tokenizer"]
-    prot = protocol(cfg)
-    ds = Dataset.open(tok.data_dir)
-    key = {"tokenizer": tok.config_hash, "checkpoint": tok.summary["checkpoint_sha256"],
-           "dataset": ds.manifest["identity_hash"], "episodes": _hash([e.sha256 for e in ds.select("train")]),
-           "actions": A, "seed": cfg.seed, "protocol": {k: getattr(prot, k) for k in ("bc_steps", "bc_batch",
-                                                                                     "bc_hidden", "bc_lr")}}
-    path = Path(work_dir) / f"bc_policy-{_hash(key)}" / "policy.pt"
-    shape = (cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim)
-    if path.is_file():
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-        policy = BCPolicy(shape, A, prot.bc_hidden)
-        policy.load_state_dict(saved["model"])
-        policy.eval().requires_grad_(False)
-        policy.info = json.loads(saved["info"])
-        return policy
-    t0 = time.perf_counter()
-    train = _bc_examples(ds, ds.select("train"), tok.latents_dir, A)
-    policy = train_bc_policy(*train, A, prot, cfg.seed)
-    info = {"key": key, "train_s": time.perf_counter() - t0, "input": "tokenizer latent z_t + one-hot a_t",
-            "train": _bc_eval(policy, *train), "holdout": _bc_eval(policy, *_bc_examples(
-                ds, ds.select("holdout"), tok.latents_dir, A)), "params": sum(p.numel() for p in policy.parameters())}
-    buf = io.BytesIO()
-    torch.save({"model": policy.state_dict(), "info": json.dumps(info)}, buf)
-    atomic_write_bytes(path, buf.getvalue())
-    policy.info = info
-    return policy
-
-
 # --------------------------------------------------------------------------- FVD reference
 
 
 @dataclass
 class FVDReference:
-    """`shared["fvd_reference"]`: holdout statistics and the extractor that made them."""
+    """`shared["fvd_reference"]`: holdout statistics (with the features, for KVD) and the extractor that made them."""
 
-    stats: Any  # FVDStats
+    stats: Any  # FVDStats; `.features` (N_ref, 400) float32 is never None here (`holdout_stats` ensures it)
     extractor: Any  # I3DFeatures
     chunking: dict
     dataset_checksum: str
+
+
+def dataset_checksum(ds) -> str:
+    """Identity of a dataset's content: sha256 over every episode's file name and checksum."""
+    items = sorted((e["file"], e["sha256"]) for e in ds.manifest["episodes"])
+    return hashlib.sha256(json.dumps(items).encode()).hexdigest()
 
 
 def holdout_checksum(ds) -> str:
@@ -381,10 +266,10 @@ def train_row(cfg: Config, run_dir: Path, tok: TokenizerArtifacts) -> dict:
 
 def load_dynamics(cfg: Config, run_dir: Path, device: torch.device):
     from dreamer4.dynamics import DynamicsModel
-    from dreamer4.train.checkpoint import load_checkpoint
+    from dreamer4.train.checkpoint import load_model_weights
 
     model = DynamicsModel.from_config(cfg).to(device)
-    model.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "last.pt", map_location=device)["model"])
+    load_model_weights(run_dir / "checkpoints" / "last.pt", model, map_location=device)  # one-line mismatch error
     return model.eval().requires_grad_(False)
 
 
@@ -451,8 +336,9 @@ def measure_fps(model, tokenizer, cfg: Config, prot: Protocol) -> dict:
 
 
 @torch.inference_mode()
-def generate_clips(model, tokenizer, cfg: Config, policy: BCPolicy, prot: Protocol) -> np.ndarray:
-    """The FVD videos (module docstring) as uint8 chunks (N, 16, H, W, 3), N = videos · frames / 16."""
+def generate_clips(model, tokenizer, cfg: Config, policy: nn.Module, prot: Protocol) -> np.ndarray:
+    """The FVD videos (module docstring) as uint8 chunks (N, 16, H, W, 3), N = videos · frames / 16.
+    `policy` is the shared `dreamer4.experiments.bc_policy.BCPolicy` (not imported here: it imports this)."""
     from dreamer4.sampling import InteractiveSampler, StreamDecoder
     from dreamer4.tokenizer import to_uint8
 
@@ -470,8 +356,8 @@ def generate_clips(model, tokenizer, cfg: Config, policy: BCPolicy, prot: Protoc
     return np.concatenate(chunks)
 
 
-def measure_fvd(model, tokenizer, cfg: Config, policy: BCPolicy, ref: FVDReference, prot: Protocol) -> dict:
-    from dreamer4.metrics.fvd import FVDStats, fvd_from_stats
+def measure_fvd(model, tokenizer, cfg: Config, policy: nn.Module, ref: FVDReference, prot: Protocol) -> dict:
+    from dreamer4.metrics.fvd import FVDStats, fvd_from_stats, kvd, kvd_bootstrap
 
     t0 = time.perf_counter()
     clips = generate_clips(model, tokenizer, cfg, policy, prot)
@@ -481,10 +367,17 @@ def measure_fvd(model, tokenizer, cfg: Config, policy: BCPolicy, ref: FVDReferen
     ext = ref.extractor.extractor_id
     result = fvd_from_stats(FVDStats.from_features(feats, ext), ref.stats)
     rng = np.random.default_rng(cfg.seed)
-    boot = [fvd_from_stats(FVDStats.from_features(feats[rng.integers(len(feats), size=len(feats))], ext),
-                           ref.stats).fvd for _ in range(prot.fvd_bootstrap)]
-    return {"fvd": result.fvd, "fvd_chunks": result.n_gen, "fvd_extractor": ext,
-            "fvd_spread": float(np.std(boot, ddof=1)) if len(boot) > 1 else 0.0,
+    resamples = [rng.integers(len(feats), size=len(feats)) for _ in range(prot.fvd_bootstrap)]
+    boot = [fvd_from_stats(FVDStats.from_features(feats[i], ext), ref.stats).fvd for i in resamples]
+    # KVD of the same resamples (one pass over the Gram matrices). A row drawn twice is a pair of equal
+    # points, which lifts each resample's KVD by ~(k(x, x) − k(x, x'))/N; only the spread is used
+    kboot = kvd_bootstrap(feats, ref.stats.features, resamples)
+
+    def spread(values) -> float:
+        return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+    return {"fvd": result.fvd, "fvd_chunks": result.n_gen, "fvd_extractor": ext, "fvd_spread": spread(boot),
+            "kvd": kvd(feats, ref.stats.features), "kvd_chunks": result.n_gen, "kvd_spread": spread(kboot),
             "fvd_detail": {"ref_chunks": result.n_ref, "videos": prot.fvd_videos, "video_frames":
                            video_frames(model.context), "steps": cfg.sampling.steps, "context": "none",
                            "policy": "shared BC policy, sampled", "bootstrap": prot.fvd_bootstrap,

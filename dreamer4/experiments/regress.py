@@ -1,16 +1,9 @@
 """Regression gates (`make regress`, `dreamer4 regress ...`): fail when interactive FPS falls, or the
 final cascade row's FVD rises, beyond a stated tolerance against committed baselines.
 
-- **fps** — the profile's final model (`load_config(profile)`, untrained weights: speed does not depend
-  on them) generating at batch 1, K = 4, KV cache, each frame decoded to pixels (`interactive_fps` with
-  an `InteractiveSampler` + `StreamDecoder`, as `benchmarks/test_bench_dynamics.py`). Raw FPS moves with
-  the machine and its load, so it is judged as a ratio to a fixed reference workload timed in the same
-  process, interleaved with it: ref, fps, ref, fps, …, ref. Per FPS repeat r the normalized FPS is
-  `fps[r] × mean(ref_s[r], ref_s[r + 1])` (the reference timings just before and after it), a
-  dimensionless "frames per reference unit"; the gated number is its median over repeats. The
-  reference is plain torch (`ReferenceWorkload`: a small fp32 transformer, functional ops, fixed seeded
-  weights), never project code, so a project slow-down cannot slow the reference too and cancel out.
-  Baseline: `benchmarks/baselines/<profile>-fps.json`, the `--benchmark-json` output of
+- **fps** — the profile's final model generating at batch 1, K = 4, KV cache, each frame decoded,
+  as frames per unit of a fixed plain-torch reference workload timed interleaved with it (normalized
+  FPS: the measurement is `dreamer4.experiments.fps`, its module docstring says why). Baseline: `benchmarks/baselines/<profile>-fps.json`, the `--benchmark-json` output of
   `benchmarks/test_bench_regress.py` (`make regress-baseline`); the number is in its `extra_info`.
   Gate: fail when normalized FPS < (1 − FPS_TOLERANCE) × baseline.
 - **fvd** — the current result of the spec's final row (`results/ablations/<profile>/nz256.json`, current
@@ -40,9 +33,7 @@ them). `check` runs both gates: 1 if either regressed, else 2 if either lacks in
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
-import math
 import statistics
 import sys
 import time
@@ -50,34 +41,34 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterable
 
-from dreamer4.config import REPO_ROOT, ConfigError, load_config, to_dict
+from dreamer4.config import REPO_ROOT, ConfigError
 from dreamer4.records import provenance, run_record
 from dreamer4.experiments.cascade import (
     Measure,
     Stage,
     read_result,
     result_path,
+    seed_path,
     results_dir,
     run_cascade,
     spec_relpath,
     staleness,
 )
-from dreamer4.experiments.spec import load_spec, resolve, select
+from dreamer4.experiments.fps import FPS_PROTOCOLS, measure_fps
+from dreamer4.experiments.resolve import resolve, select
+from dreamer4.experiments.spec import load_spec
 from dreamer4.io import atomic_write_json
 
 if TYPE_CHECKING:
-    from dreamer4.config import Config
     from dreamer4.experiments.spec import ResolvedRow, Spec
 
 FPS_TOLERANCE = 0.15  # normalized FPS may fall at most 15% below its baseline
 FVD_K = 2.0  # FVD may rise at most max(FVD_K · seed std, FVD_FLOOR · seed mean) above the seed mean
 FVD_FLOOR = 0.05
 FVD_MIN_SEEDS = 3
-FPS_STEPS = 4  # K of the gated FPS (the final design's K)
 BASELINE_FORMAT = 1
 CASCADE = REPO_ROOT / "ablations" / "cascade.yaml"
 BASELINES = REPO_ROOT / "benchmarks" / "baselines"
-MODEL_SECTIONS = ("dynamics", "tokenizer", "objective", "sampling")  # what the FPS model is built from
 EXIT = {"pass": 0, "fail": 1, "missing": 2}
 
 
@@ -118,151 +109,6 @@ def exit_code(gates: Iterable[Gate]) -> int:
 
 def _pct(x: float) -> str:
     return f"{100 * x:+.1f}%"
-
-
-# --------------------------------------------------------------------------- reference workload
-
-
-@dataclass(frozen=True)
-class FPSProtocol:
-    """Sizes of the FPS gate per profile (each FPS repeat also generates C warm-up frames first)."""
-
-    frames: int  # timed frames per FPS repeat
-    repeats: int  # FPS repeats, each bracketed by reference timings
-    ref_runs: int  # timed reference units per bracket (their median)
-
-
-FPS_PROTOCOLS = {
-    "smoke": FPSProtocol(frames=2, repeats=2, ref_runs=2),
-    "small": FPSProtocol(frames=16, repeats=5, ref_runs=5),
-    "gpu": FPSProtocol(frames=64, repeats=5, ref_runs=5),
-}
-
-# One reference unit: `passes` forwards of a `blocks`-deep pre-norm transformer over 1 × `tokens`, fp32.
-# The shape class of the interactive model's per-frame work (small matmuls, attention, norms at batch 1).
-# Change any field and every FPS baseline goes stale (it is compared as a whole).
-REFERENCE = {"version": 1, "width": 128, "heads": 4, "mlp": 512, "tokens": 64, "blocks": 4, "passes": 8,
-             "dtype": "float32"}
-
-
-class ReferenceWorkload:
-    """The fixed reference unit of `REFERENCE` in plain torch, with weights drawn from a fixed seed."""
-
-    def __init__(self, device="cpu"):
-        import torch
-
-        r = REFERENCE
-        self.device = torch.device(device)
-        D, M = r["width"], r["mlp"]
-        g = torch.Generator().manual_seed(0)
-
-        def w(rows: int, cols: int):
-            return (torch.randn(rows, cols, generator=g) / math.sqrt(cols)).to(self.device)
-
-        self.layers = [(w(3 * D, D), w(D, D), w(M, D), w(D, M)) for _ in range(r["blocks"])]
-        self.x = torch.randn(1, r["tokens"], D, generator=g).to(self.device)  # (B=1, T, D)
-
-    def run(self):
-        import torch
-        import torch.nn.functional as F
-
-        r = REFERENCE
-        T, D, H = r["tokens"], r["width"], r["heads"]
-        with torch.inference_mode():
-            for _ in range(r["passes"]):
-                x = self.x
-                for qkv, out, up, down in self.layers:
-                    q, k, v = F.linear(F.layer_norm(x, (D,)), qkv).view(1, T, 3, H, D // H).permute(2, 0, 3, 1, 4)
-                    a = F.scaled_dot_product_attention(q, k, v, is_causal=True)  # (1, H, T, D/H)
-                    x = x + F.linear(a.transpose(1, 2).reshape(1, T, D), out)
-                    x = x + F.linear(F.silu(F.linear(F.layer_norm(x, (D,)), up)), down)
-        return x
-
-    def seconds(self, runs: int) -> float:
-        """Median seconds of one reference unit over `runs` timed units."""
-        import torch
-
-        times = []
-        for _ in range(runs):
-            if self.device.type == "cuda":
-                torch.cuda.synchronize(self.device)
-            t0 = time.perf_counter()
-            self.run()
-            if self.device.type == "cuda":
-                torch.cuda.synchronize(self.device)
-            times.append(time.perf_counter() - t0)
-        return statistics.median(times)
-
-
-def normalized_fps(fps: list[float], ref_s: list[float]) -> list[float]:
-    """Per FPS repeat r: fps[r] × mean(ref_s[r], ref_s[r + 1]), frames per reference unit (the timings
-    interleave ref, fps, ref, …, ref: one more reference timing than FPS repeats)."""
-    if len(ref_s) != len(fps) + 1:
-        raise ValueError(f"{len(fps)} FPS repeats need {len(fps) + 1} bracketing reference timings, got {len(ref_s)}")
-    return [f * (ref_s[r] + ref_s[r + 1]) / 2 for r, f in enumerate(fps)]
-
-
-def model_hash(cfg: Config) -> str:
-    """Hash of the config sections the FPS model is built from (other sections do not stale the baseline)."""
-    blob = json.dumps({s: to_dict(getattr(cfg, s)) for s in MODEL_SECTIONS}, sort_keys=True, default=list)
-    return hashlib.sha256(blob.encode()).hexdigest()[:12]
-
-
-def _device(cfg: Config):
-    import torch
-
-    name = cfg.train.device
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("train.device='cuda' but no CUDA device is available")
-    return torch.device(name)
-
-
-def measure_fps(profile: str, threads: int = 1, overrides: Iterable[str] = (),
-                prot: FPSProtocol | None = None) -> dict:
-    """The FPS gate's measurement (module docstring): a JSON-able dict with `fps_normalized` and what it
-    was made of, and the fields a baseline must match (`BASELINE_KEYS`)."""
-    import torch
-
-    from dreamer4.dynamics import DynamicsModel
-    from dreamer4.metrics.speed import interactive_fps
-    from dreamer4.sampling import InteractiveSampler, StreamDecoder
-    from dreamer4.tokenizer import Tokenizer
-
-    if profile not in FPS_PROTOCOLS:
-        raise ValueError(f"no FPS gate at profile {profile!r} (it cannot run here); "
-                         f"profiles: {', '.join(FPS_PROTOCOLS)}")
-    cfg = load_config(profile, overrides=overrides)
-    prot = prot or FPS_PROTOCOLS[profile]
-    device = _device(cfg)
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
-            model = DynamicsModel.from_config(cfg).to(device).eval()
-            tokenizer = Tokenizer(cfg.tokenizer).to(device).eval()
-        sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=StreamDecoder(tokenizer),
-                                     steps=FPS_STEPS)
-        ref = ReferenceWorkload(device)
-        ref.seconds(1)  # warm-up (allocator, kernels)
-        ref_s, fps = [ref.seconds(prot.ref_runs)], []
-        for r in range(prot.repeats):
-            fps.append(interactive_fps(sampler, frames=prot.frames, decode=True, seed=r)["fps"])
-            ref_s.append(ref.seconds(prot.ref_runs))
-        threads_used = torch.get_num_threads()
-    finally:
-        torch.set_num_threads(before)
-    norm = normalized_fps(fps, ref_s)
-    return {"gate": "fps", "fps_normalized": statistics.median(norm), "fps": statistics.median(fps),
-            "reference_s": statistics.median(ref_s), "fps_normalized_repeats": norm, "fps_repeats": fps,
-            "reference_s_repeats": ref_s, "fps_normalized_spread": statistics.stdev(norm) if len(norm) > 1 else 0.0,
-            "profile": profile, "steps": FPS_STEPS, "decode": True, "batch_size": 1, "threads": threads_used,
-            "device": device.type, "reference": dict(REFERENCE), "model_hash": model_hash(cfg),
-            "context": model.context, "frames": prot.frames, "repeats": prot.repeats, "ref_runs": prot.ref_runs,
-            "params": {"dynamics": sum(p.numel() for p in model.parameters()),
-                       "tokenizer": sum(p.numel() for p in tokenizer.parameters())}}
 
 
 # --------------------------------------------------------------------------- fps gate
@@ -338,8 +184,10 @@ def fvd_threshold(mean: float, std: float, k: float = FVD_K, floor: float = FVD_
 
 
 def _target(spec: Spec, profile: str, overrides: Iterable[str], row: str | None) -> ResolvedRow:
+    """The gated row at the spec's first seed (the one the gate reads)."""
     rows = resolve(spec, profile, list(overrides))
-    return rows[-1] if row is None else select(rows, [row])[0]
+    target = rows[-1] if row is None else select(rows, [row])[0]
+    return target.at_seed(spec.seeds_at(profile)[0])
 
 
 def judge_fvd(record: dict, baseline: dict, row: ResolvedRow, spec: Spec, profile: str) -> Gate:
@@ -374,7 +222,7 @@ def fvd_gate(profile: str, spec_path: str | Path = CASCADE, results_root: str | 
     spec = load_spec(spec_path)
     target = _target(spec, profile, overrides, row)
     where = f"fvd gate [{profile}] row {target.id}"
-    path = result_path(results_root, spec, profile, target.id)
+    path = seed_path(results_root, spec, profile, target.id, target.config.seed)
     record = read_result(path)
     why = staleness(record, target, spec)
     if why is None and not isinstance(record["metrics"].get("fvd"), (int, float)):
@@ -430,13 +278,13 @@ def baseline_fvd(profile: str, seeds: Iterable[int] = (0, 1, 2), spec_path: str 
     per_seed = []
     for k in seeds:
         root = results_dir(results_root, spec, profile) / "seeds" / f"seed{k}"
-        (record,) = run_cascade(profile, spec_path, [target.id], measure, stages=stages,
-                                overrides=[*overrides, f"seed={k}"], results_root=root,
-                                work_dir=runs / "regress" / f"seed{k}", log=log)
+        (record,) = run_cascade(profile, spec_path, [target.id], measure, stages=stages, overrides=overrides,
+                                results_root=root, work_dir=runs / "regress" / f"seed{k}", seeds=[k],
+                                any_seeds=True, log=log)
         m = record["metrics"]
         per_seed.append({"seed": k, "fvd": m["fvd"], "fvd_spread": m.get("fvd_spread"), "fvd_chunks": m["fvd_chunks"],
                          "fvd_extractor": m["fvd_extractor"], "config_hash": record["config_hash"],
-                         "result": spec_relpath(result_path(root, spec, profile, target.id)),
+                         "result": spec_relpath(seed_path(root, spec, profile, target.id, k)),
                          "git_commit": record.get("code_version", {}).get("git_commit"),
                          "wall_s": record.get("wall_s")})
     protocol = {(s["fvd_chunks"], s["fvd_extractor"]) for s in per_seed}

@@ -13,9 +13,12 @@ dynamics}`, latent cache `runs/<profile>/latents`):
    rolls). Per-frame pixel MSE against the recorded frames is expected to grow as the game diverges
    (enemies move at random); "no blow-up" means it levels off at or below the error of an *unrelated*
    real frame (the recorded frames of another window at the same step), i.e. the model keeps drawing
-   plausible Crafter frames instead of drifting to noise or saturation. Criteria (both must hold): every
-   value finite; mean MSE over the last quarter ≤ `UNRELATED_FACTOR` × the unrelated-frame MSE; and mean
-   MSE over the last quarter ≤ `PLATEAU_FACTOR` × the second quarter's (it has stopped growing).
+   plausible Crafter frames instead of drifting to noise or saturation. Criteria (all must hold): every
+   value finite; mean MSE over the last quarter ≤ `UNRELATED_FACTOR` × the unrelated-frame MSE; mean
+   MSE over the last quarter ≤ `PLATEAU_FACTOR` × the second quarter's (it has stopped growing); and no
+   collapse — a blur to the mean image also has a low MSE, so the last quarter's per-frame pixel
+   variance and high-frequency energy (mean squared difference of neighbouring pixels) must each be
+   ≥ `COLLAPSE_FACTOR` × the recorded frames' (`frame_statistics`).
 
 Results: `results/dynamics/<profile>/rollouts.{json,md}` (run_record provenance, the checkpoints'
 hashes, per-step curves), written atomically.
@@ -30,13 +33,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamer4.config import Config
+from dreamer4.config import Config, ConfigError
 from dreamer4.experiments.windows import generate_pixels, holdout_windows, tokenizer_ceiling
 from dreamer4.records import run_record
 from dreamer4.io import atomic_write_json, atomic_write_text
 
 UNRELATED_FACTOR = 1.25
 PLATEAU_FACTOR = 1.5
+COLLAPSE_FACTOR = 0.5  # a generated frame keeps at least half the data's per-frame variance and detail
 
 
 def _sha256(path: Path) -> str:
@@ -95,23 +99,43 @@ def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> dict:
     mse = _mse_by_step(gen, truth)
     unrelated = _mse_by_step(np.roll(truth, 1, axis=0), truth)  # another window's frame, same step
     q = max(len(mse) // 4, 1)
+    stats = {"generated": frame_statistics(gen[:, -q:]), "recorded": frame_statistics(truth[:, -q:])}
     return {"windows": len(win.ids), "context": win.context, "generate_s": gen_s,
             "pixel_mean_last_quarter": float(gen[:, -q:].mean() / 255.0),
-            "pixel_mean_truth": float(truth.mean() / 255.0), **bounded_error(mse, unrelated)}
+            "pixel_mean_truth": float(truth.mean() / 255.0), **bounded_error(mse, unrelated, stats)}
 
 
-def bounded_error(mse: np.ndarray, unrelated: np.ndarray) -> dict:
+def frame_statistics(frames: np.ndarray) -> dict:
+    """Mean per-frame pixel variance and high-frequency energy (mean squared difference of horizontally
+    and vertically neighbouring pixels) of uint8 frames (..., H, W, 3), on [0, 1]."""
+    x = np.asarray(frames, dtype=np.float64) / 255.0
+    x = x.reshape(-1, *x.shape[-3:])  # (frames, H, W, 3)
+    variance = x.reshape(len(x), -1).var(axis=1).mean()
+    hf = 0.5 * (np.square(np.diff(x, axis=1)).mean() + np.square(np.diff(x, axis=2)).mean())
+    return {"variance": float(variance), "high_freq": float(hf)}
+
+
+def bounded_error(mse: np.ndarray, unrelated: np.ndarray, stats: dict | None = None) -> dict:
     """The no-blow-up criteria (module docstring) on per-step MSE curves (L,) of the model and of an
-    unrelated real frame."""
+    unrelated real frame, and — given `stats` {"generated", "recorded"} of `frame_statistics` over the
+    last quarter — the no-collapse criterion."""
     mse, unrelated = np.asarray(mse, dtype=np.float64), np.asarray(unrelated, dtype=np.float64)
     q = max(len(mse) // 4, 1)
     last, second, unrel = float(mse[-q:].mean()), float(mse[q:2 * q].mean()), float(unrelated[-q:].mean())
     finite = bool(np.isfinite(mse).all())
     bounded = finite and last <= UNRELATED_FACTOR * unrel and last <= PLATEAU_FACTOR * second
-    return {"frames": len(mse), "mse_by_step": mse.tolist(), "unrelated_mse_by_step": unrelated.tolist(),
-            "mse_last_quarter": last, "mse_second_quarter": second, "unrelated_mse_last_quarter": unrel,
-            "finite": finite, "criteria": {"unrelated_factor": UNRELATED_FACTOR, "plateau_factor": PLATEAU_FACTOR},
-            "bounded": bool(bounded)}
+    out = {"frames": len(mse), "mse_by_step": mse.tolist(), "unrelated_mse_by_step": unrelated.tolist(),
+           "mse_last_quarter": last, "mse_second_quarter": second, "unrelated_mse_last_quarter": unrel,
+           "finite": finite, "criteria": {"unrelated_factor": UNRELATED_FACTOR, "plateau_factor": PLATEAU_FACTOR,
+                                          "collapse_factor": COLLAPSE_FACTOR}}
+    if stats is not None:
+        g, r = stats["generated"], stats["recorded"]
+        ratios = {k: g[k] / r[k] if r[k] > 0 else float("inf") for k in ("variance", "high_freq")}
+        out["frame_statistics"] = {**stats, "ratio": ratios}
+        out["collapsed"] = bool(min(ratios.values()) < COLLAPSE_FACTOR)
+        bounded = bounded and not out["collapsed"]
+    out["bounded"] = bool(bounded)
+    return out
 
 
 def evaluate_dynamics(cfg: Config, tokenizer_dir: Path | None = None, dynamics_dir: Path | None = None,
@@ -131,8 +155,8 @@ def evaluate_dynamics(cfg: Config, tokenizer_dir: Path | None = None, dynamics_d
     data_dir = Path(data_dir or cfg.path(cfg.data_dir))
     out = Path(out or Path("results") / "dynamics" / cfg.profile)
     if context > cfg.dynamics.transformer.context - 1:
-        raise ValueError(f"context={context} must be ≤ dynamics.transformer.context − 1 = "
-                         f"{cfg.dynamics.transformer.context - 1}")
+        raise ConfigError(f"context={context} must be ≤ dynamics.transformer.context − 1 = "
+                          f"{cfg.dynamics.transformer.context - 1}")
     if cfg.train.threads is not None:
         torch.set_num_threads(cfg.train.threads)
     device = resolve_device(cfg.train.device)
@@ -211,4 +235,9 @@ def render(r: dict) -> str:
         f"(recorded {lr['pixel_mean_truth']:.3f}) → **{'bounded' if lr['bounded'] else 'NOT bounded'}**.",
         "",
     ]
+    if "frame_statistics" in lr:
+        ratio = lr["frame_statistics"]["ratio"]
+        lines[-1:-1] = ["", f"No collapse: last-quarter per-frame variance ×{ratio['variance']:.2f} and high-frequency "
+                            f"energy ×{ratio['high_freq']:.2f} of the recorded frames' (limit ≥ "
+                            f"×{lr['criteria']['collapse_factor']}) → {'collapsed' if lr['collapsed'] else 'not collapsed'}."]
     return "\n".join(lines)

@@ -1,11 +1,12 @@
-"""Declarative experiment specs (`ablations/*.yaml`): strict loading and per-profile resolution.
+"""Declarative experiment specs (`ablations/*.yaml`): the data classes and strict loading.
 
 A spec names experiments and holds no code (DESIGN §4): a `base` of config overrides and an
 ordered list of `rows`, each applied on top of the previous row's resolved config (cumulative, as
 `tab:ablations` reads), with the paper's numbers and, optionally, `claims` about them and an
 evaluation-only `sweep`. The format is documented in docs/cascade.md; `load_spec` checks it
-strictly (unknown keys name the valid ones, config keys are checked against the typed config) and
-`resolve(spec, profile)` turns it into one validated `Config` per row.
+strictly (unknown keys name the valid ones, config keys are checked against the typed config).
+Resolution and display live in dreamer4.experiments.resolve: `resolve(spec, profile)` turns a
+spec into one validated `Config` per row, `format_rows` prints them (`dreamer4 spec show`).
 
 Resolution at a profile:  profile config → `base` → `profiles.<profile>` → row 1 → row 2 → …
 
@@ -38,19 +39,19 @@ from typing import Any
 
 import yaml
 
-from dreamer4.config import PROFILES, Config, ConfigError, _closest, config_hash, load_config, merge, validate
+from dreamer4.config import PROFILES, Config, ConfigError, _closest, config_hash, merge
 
 # Metrics a spec may declare (its table columns), and which direction is better.
-METRICS = {"train_step_s": "lower", "fps": "higher", "fvd": "lower"}
-EXPECTATIONS = ("increase", "decrease", "no_increase", "no_decrease")
+METRICS = {"train_step_s": "lower", "fps": "higher", "fvd": "lower", "kvd": "lower"}
+EXPECTATIONS = ("increase", "decrease", "no_increase", "no_decrease", "no_change")
 OPERATORS = ("from", "times", "div")
 
-TOP_KEYS = ("extends", "version", "experiment", "description", "metrics", "base", "profiles", "rows", "sweep",
-            "claims")
+TOP_KEYS = ("extends", "version", "experiment", "description", "metrics", "seeds", "budget", "base", "profiles",
+            "rows", "sweep", "claims")
 ROW_KEYS = ("id", "name", "overrides", "paper", "note")
 SWEEP_KEYS = ("key", "values")
 CLAIM_KEYS = ("id", "claim", "checks")
-CHECK_KEYS = ("metric", "row", "vs", "expect", "tolerance")
+CHECK_KEYS = ("metric", "row", "vs", "expect", "tolerance", "level")
 # Config fields a spec may not set: the profile is chosen by `resolve`.
 RESERVED = ("profile",)
 
@@ -82,13 +83,15 @@ class Op:
 
 @dataclass(frozen=True)
 class Check:
-    """ratio = metric(row) / metric(vs), expected to `expect` by more than `tolerance`."""
+    """ratio = metric(row) / metric(vs), expected to `expect` by more than `tolerance`, decided by the
+    ratio's `level` (two-sided) interval over seeds (`dreamer4.report.claims`)."""
 
     metric: str
     row: str  # "row_id" or "row_id@sweep_value"
     vs: str
     expect: str
     tolerance: float
+    level: float = 0.95
 
 
 @dataclass(frozen=True)
@@ -127,6 +130,12 @@ class Spec:
     rows: tuple[RowSpec, ...]
     sweep: Sweep | None
     claims: tuple[Claim, ...]
+    seeds: dict = dataclasses.field(default_factory=dict)  # profile → seeds; "*" = every other profile
+    budget: dict = dataclasses.field(default_factory=dict)  # profile → training FLOPs per row
+
+    def seeds_at(self, profile: str) -> tuple[int, ...]:
+        """The seeds every row runs at `profile` (the spec's `seeds`; (0,) when it has none)."""
+        return tuple(self.seeds.get(profile, self.seeds.get("*", (0,))))
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -158,10 +167,21 @@ class ResolvedRow:
     parent: str | None  # previous row's id (None: the profile config)
     sweep: tuple[SweepPoint, ...] = ()
     model: dict = dataclasses.field(default_factory=dict)  # `check_config`'s summary ({} unchecked)
+    seeds: tuple[int, ...] = (0,)
+    flops_per_step: float | None = None  # with a spec budget: the count `train.steps` was derived from
 
     @property
     def config_hash(self) -> str:
         return config_hash(self.config)
+
+    def at_seed(self, seed: int) -> "ResolvedRow":
+        """This row at one seed: `seed` and `loader.seed` set to it (model init, objective noise, data
+        order, generation noise), so rows at the same seed share their random draws (paired)."""
+        def seeded(cfg: Config) -> Config:
+            return dataclasses.replace(cfg, seed=seed, loader=dataclasses.replace(cfg.loader, seed=seed))
+
+        return dataclasses.replace(self, config=seeded(self.config),
+                                   sweep=tuple(SweepPoint(p.value, seeded(p.config)) for p in self.sweep))
 
 
 # --------------------------------------------------------------------------- loading
@@ -261,8 +281,52 @@ def _parse_check(data: Any, where: str, metrics: tuple[str, ...]) -> Check:
     tol = data.get("tolerance", 0.0)
     if not _number(tol) or tol < 0:
         _fail(where, f"tolerance must be a number ≥ 0, got {tol!r}")
+    level = data.get("level", 0.95)
+    if not _number(level) or not 0.5 <= level < 1:
+        _fail(where, f"level (of the two-sided interval) must lie in [0.5, 1), got {level!r}")
     return Check(metric=data["metric"], row=str(data["row"]), vs=str(data["vs"]), expect=data["expect"],
-                 tolerance=float(tol))
+                 tolerance=float(tol), level=float(level))
+
+
+def _parse_seeds(data: Any, where: str) -> dict:
+    """`seeds: [0, 1]` (every profile) or `seeds: {small: [0, 1, 2], smoke: [0, 1]}`."""
+    if data is None:
+        return {}
+    per_profile = data if isinstance(data, dict) else {"*": data}
+    out = {}
+    for name, seeds in per_profile.items():
+        key = f"{where}: seeds" + (f".{name}" if name != "*" else "")
+        if name != "*" and name not in PROFILES:
+            _fail(key, f"unknown profile {name!r}; {_closest(str(name), PROFILES)}")
+        if not isinstance(seeds, list) or not seeds:
+            _fail(key, f"expected a non-empty list of distinct integer seeds ≥ 0, got {seeds!r}")
+        for s in seeds:
+            if not isinstance(s, int) or isinstance(s, bool) or s < 0:
+                _fail(key, f"seed {s!r} is not an integer ≥ 0")
+        if len(set(seeds)) != len(seeds):
+            _fail(key, f"seeds must be distinct, got {seeds!r}")
+        out[name] = tuple(seeds)
+    return out
+
+
+def _parse_budget(data: Any, where: str) -> dict:
+    """`budget: {small: 4.0e12}`: training FLOPs per row at each profile (`dreamer4.train.budget`)."""
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        _fail(f"{where}: budget", f"expected a mapping of profile → training FLOPs per row, got {data!r}")
+    data = dict(data)
+    for name, flops in data.items():
+        if isinstance(flops, str):  # YAML 1.1 reads 4.0e12 (no sign after e) as a string
+            try:
+                data[name] = flops = float(flops)
+            except ValueError:
+                pass
+        if name not in PROFILES:
+            _fail(f"{where}: budget", f"unknown profile {name!r}; {_closest(str(name), PROFILES)}")
+        if not _number(flops) or flops <= 0:
+            _fail(f"{where}: budget.{name}", f"expected a positive number of FLOPs, got {flops!r}")
+    return {name: float(flops) for name, flops in data.items()}
 
 
 def split_ref(ref: str) -> tuple[str, str | None]:
@@ -271,15 +335,20 @@ def split_ref(ref: str) -> tuple[str, str | None]:
     return row, (at or None)
 
 
-def _read_spec(path: Path, seen: tuple[Path, ...] = ()) -> dict:
-    """A spec file's data with `extends: <file>` (relative to it) resolved: the parent's keys, then
-    this file's — each top-level key replaced whole, except `profiles`, merged per profile and key."""
+def read_spec_file(path: Path) -> Any:
+    """A spec file's YAML (safe_load); a missing file or bad YAML is a one-line SpecError naming it."""
     if not path.is_file():
         raise SpecError(f"spec file {str(path)!r} does not exist")
     try:
-        data = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
         raise SpecError(f"spec file {str(path)!r} is not valid YAML: {e}") from None
+
+
+def _read_spec(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """A spec file's data with `extends: <file>` (relative to it) resolved: the parent's keys, then
+    this file's — each top-level key replaced whole, except `profiles`, merged per profile and key."""
+    data = read_spec_file(path)
     if not isinstance(data, dict) or "extends" not in data:
         return data
     if path.resolve() in seen:
@@ -383,148 +452,11 @@ def load_spec(path: str | Path) -> Spec:
                     _fail(cwhere, f"row reference {ref!r}: this spec has no sweep; name a plain row id")
         claims.append(Claim(id=c["id"], claim=str(c["claim"]), checks=checks))
 
+    seeds = _parse_seeds(data.get("seeds"), where)
+    budget = _parse_budget(data.get("budget"), where)
+    for name in budget:
+        if "train.steps" in profiles.get(name, {}) or "train.steps" in base:
+            _fail(f"{where}: budget.{name}", "the budget derives train.steps; do not also set train.steps")
     return Spec(path=path, version=version, experiment=experiment, description=str(data.get("description") or ""),
-                metrics=metrics, base=base, profiles=profiles, rows=tuple(rows), sweep=sweep, claims=tuple(claims))
-
-
-# --------------------------------------------------------------------------- resolution
-
-
-def flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
-    """Dataclass tree → {dotted leaf key: value}."""
-    out = {}
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(value):
-            out.update(flatten(value, f"{prefix}{f.name}."))
-        else:
-            out[f"{prefix}{f.name}"] = value
-    return out
-
-
-def config_diff(parent: Any, child: Any) -> dict[str, tuple]:
-    a, b = flatten(parent), flatten(child)
-    return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-
-
-def _evaluate(key: str, op: Op, parent: dict, profile: dict, where: str) -> Any:
-    value = profile[key] if op.source == "profile" else parent[op.source or key]
-    scale = op.times if op.times is not None else op.div
-    if scale is None:
-        return value
-    if not _number(value):
-        _fail(where, f"{key}: {op.describe()} needs a number, the source is {value!r}")
-    if op.times is not None:
-        return value * op.times
-    if isinstance(value, int) and isinstance(op.div, int):
-        if value % op.div:
-            _fail(where, f"{key}: {op.describe()} of {value} is not an integer ({value} / {op.div})")
-        return value // op.div
-    return value / op.div
-
-
-def apply_overrides(parent: Config, profile_cfg: Config, overrides: dict, where: str) -> Config:
-    """`overrides` (dotted key → literal | Op) on top of `parent`; operators read `parent`."""
-    if not overrides:
-        return parent
-    flat_parent, flat_profile = flatten(parent), flatten(profile_cfg)
-    values = {key: _evaluate(key, v, flat_parent, flat_profile, where) if isinstance(v, Op) else v
-              for key, v in overrides.items()}
-    try:
-        return merge(parent, _nest(values))
-    except ConfigError as e:
-        _fail(where, str(e))
-
-
-def check_config(cfg: Config) -> dict:
-    """Everything a row's config must satisfy to be trained and sampled (raises ConfigError /
-    ValueError): cross-field checks, K | K_max, batch lengths vs context, and the dynamics model
-    itself, built on the meta device (no memory, ~10 ms even for the paper's 1.6B). Returns the
-    model's shape: spatial tokens, channels per token, tokens per frame, parameters."""
-    import torch
-
-    from dreamer4.dynamics import DynamicsModel
-    from dreamer4.objectives import check_steps
-    from dreamer4.train.dynamics import check_lengths
-
-    validate(cfg)
-    check_steps(cfg.sampling.steps, cfg.objective.k_max)
-    check_lengths(cfg)
-    with torch.device("meta"):
-        model = DynamicsModel.from_config(cfg)
-    return {"spatial_tokens": model.spatial_tokens, "channels": model.channels,
-            "tokens_per_frame": model.tokens_per_frame, "params": model.num_params()}
-
-
-def _checked(cfg: Config, where: str, check: bool) -> dict:
-    try:
-        validate(cfg)
-        return check_config(cfg) if check else {}
-    except (ConfigError, ValueError) as e:
-        _fail(where, str(e))
-
-
-def resolve(spec: Spec, profile: str, overrides: typing.Iterable[str] = (), check: bool = True) -> list[ResolvedRow]:
-    """Every row of `spec` at `profile` (dotted CLI `overrides` apply to the profile config, before
-    the spec). `check=False` skips the model build (cross-field validation still runs)."""
-    profile_cfg = load_config(profile, overrides=overrides)
-    where = f"{spec.path} at profile {profile!r}"
-    cfg = apply_overrides(profile_cfg, profile_cfg, spec.base, f"{where}: base")
-    cfg = apply_overrides(cfg, profile_cfg, spec.profiles.get(profile, {}), f"{where}: profiles.{profile}")
-    parent, parent_id, out = profile_cfg, None, []
-    for i, row in enumerate(spec.rows):
-        rwhere = f"{where}: row {row.id!r} ({row.name})"
-        cfg = apply_overrides(cfg, profile_cfg, row.overrides, rwhere)
-        model = _checked(cfg, rwhere, check)
-        diff = config_diff(parent, cfg)
-        if i and not diff:
-            _fail(rwhere, "changes nothing relative to the previous row (a silent duplicate row)")
-        points = ()
-        if spec.sweep:
-            points = []
-            for v in spec.sweep.values:
-                pwhere = f"{rwhere}: sweep {spec.sweep.key}={v!r}"
-                point = apply_overrides(cfg, profile_cfg, {spec.sweep.key: v}, pwhere)
-                _checked(point, pwhere, check)
-                points.append(SweepPoint(v, point))
-        out.append(ResolvedRow(index=i, id=row.id, name=row.name, config=cfg, diff=diff, paper=dict(row.paper),
-                               parent=parent_id, sweep=tuple(points), model=model))
-        parent, parent_id = cfg, row.id
-    return out
-
-
-def select(rows: list[ResolvedRow], ids: typing.Iterable[str] | None) -> list[ResolvedRow]:
-    """The rows named by `ids` (in spec order); None = all. Unknown ids are errors."""
-    if ids is None:
-        return list(rows)
-    ids = list(ids)
-    known = [r.id for r in rows]
-    for rid in ids:
-        if rid not in known:
-            raise SpecError(f"unknown row {rid!r}; {_closest(rid, known)}")
-    return [r for r in rows if r.id in ids]
-
-
-# --------------------------------------------------------------------------- display
-
-
-def _fmt(value: Any) -> str:
-    return "null" if value is None else (str(value).lower() if isinstance(value, bool) else str(value))
-
-
-def format_rows(spec: Spec, rows: list[ResolvedRow], profile: str) -> str:
-    """What `dreamer4 spec show` prints: each row's changes against its parent."""
-    lines = [f"{spec.path} (experiment {spec.experiment}, version {spec.version}) at profile {profile}: "
-             f"{len(rows)} rows, cumulative"]
-    if spec.sweep:
-        lines.append(f"sweep at evaluation: {spec.sweep.key} ∈ {{{', '.join(map(str, spec.sweep.values))}}}")
-    for r in rows:
-        parent = r.parent or f"profile {profile}"
-        lines.append(f"\n[{r.index + 1}] {r.id}: {r.name}   (config {r.config_hash}; vs {parent})")
-        if r.model:
-            m = r.model
-            lines.append(f"    (dynamics: N_z={m['spatial_tokens']} × {m['channels']} channels, "
-                         f"{m['tokens_per_frame']} tokens/frame, {m['params'] / 1e6:.2f}M parameters)")
-        for key, (old, new) in r.diff.items():
-            lines.append(f"    {key}: {_fmt(old)} → {_fmt(new)}")
-    return "\n".join(lines) + "\n"
+                metrics=metrics, base=base, profiles=profiles, rows=tuple(rows), sweep=sweep, claims=tuple(claims),
+                seeds=seeds, budget=budget)

@@ -9,7 +9,7 @@ tokenizer:
   bottleneck_dim: 16
   encoder: {width: 512, depth: 8, heads: 8, kv_heads: 8, context: 32}
   decoder: {width: 512, depth: 8, heads: 8, kv_heads: 8, context: 32}
-train: {steps: 100000, precision: bf16}
+train: {steps: 100000}
 # dynamics (docs/dynamics.md): N_b·D_b = 1024 values → 64 spatial tokens × 16 channels.
 dynamics:
   spatial_tokens: 64

@@ -14,7 +14,7 @@ tokenizer:
   bottleneck_dim: 16
   encoder: {width: 1024, depth: 16, heads: 16, kv_heads: 16, context: 192}
   decoder: {width: 1024, depth: 16, heads: 16, kv_heads: 16, context: 192}
-train: {steps: 1000000, precision: bf16}
+train: {steps: 1000000}
 # dynamics (paper appendix A): the 512×16 bottleneck reshaped to N_z = 256 tokens × 32 channels,
 # context C = 192, ~1.6B parameters (width 2048, 36 layers, GQA 16/4, long context every 4 layers).
 # Registers: the paper does not give S_r; 8 here. The paper's Minecraft action space is

@@ -23,7 +23,7 @@ tokenizer:
   eval_clips: 48
 # threads 1: on the shared 2-core machine two threads stall in OpenMP barriers whenever a core is
 # taken (measured 5-10x slower per step at load 8-12); one thread is also the benchmarks' setting.
-train: {steps: 3000, time_budget_s: 1200, precision: bf16, threads: 1}
+train: {steps: 3000, threads: 1}
 # dynamics (docs/dynamics.md): N_b·D_b = 800 values → 32 spatial tokens × 25 channels (the
 # cascade's first rows use 8 × 100, as the paper's 64 → 256); sized for ≥ 20 FPS with decode on 2 cores.
 # Depth 6 with a time layer every 2 (S T S T S T): at this depth "every 4" would leave one time layer,

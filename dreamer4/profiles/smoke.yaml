@@ -12,7 +12,8 @@ tokenizer:
   batch_size: 2
   seq_len: 3
   eval_clips: 4
-train: {steps: 4, eval_every: 2, ckpt_every: 2, log_every: 1, precision: fp32}
+train: {steps: 4, eval_every: 2, ckpt_every: 2, log_every: 1}
+optim: {warmup_steps: 2}
 # dynamics (docs/dynamics.md): N_b·D_b = 64 values → 4 spatial tokens × 16 channels.
 dynamics:
   spatial_tokens: 4

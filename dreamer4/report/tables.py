@@ -22,15 +22,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
-from dreamer4.experiments.cascade import load_results, results_dir, spec_relpath
-from dreamer4.experiments.spec import ResolvedRow, Spec, load_spec, resolve
-from dreamer4.io import atomic_write_text
+from dreamer4.experiments.results import aggregate, load_results, results_dir, row_path, spec_relpath
+from dreamer4.experiments.resolve import resolve
+from dreamer4.experiments.spec import ResolvedRow, Spec, load_spec
+from dreamer4.io import atomic_write_json, atomic_write_text
 from dreamer4.report import claims as claims_mod
 from dreamer4.report.paper import HARDWARE
 
 DASH = "—"
-LABELS = {"train_step_s": "Train step s", "fps": "FPS", "fvd": "FVD"}
-FORMATS = {"train_step_s": "{:.2f}", "fps": "{:.1f}", "fvd": "{:.0f}"}
+LABELS = {"train_step_s": "Train step s", "fps": "FPS", "fvd": "FVD", "kvd": "KVD"}
+FORMATS = {"train_step_s": "{:.2f}", "fps": "{:.1f}", "fvd": "{:.0f}", "kvd": "{:.1f}"}
 
 
 @dataclass
@@ -56,10 +57,11 @@ def _ratio(value: float | None, first: float | None) -> float | None:
     return value / first
 
 
-def _cell(metric: str, value: float | None, ratio: float | None) -> str:
+def _cell(metric: str, value: float | None, ratio: float | None, half: float | None = None) -> str:
     if value is None:
         return DASH
-    return _fmt(metric, value) + (f" (×{ratio:.2f})" if ratio is not None else "")
+    ci = f" ± {FORMATS[metric].format(half)}" if half is not None else ""
+    return _fmt(metric, value) + ci + (f" (×{ratio:.2f})" if ratio is not None else "")
 
 
 def hardware(records: Iterable[dict]) -> list[str]:
@@ -79,6 +81,11 @@ def hardware(records: Iterable[dict]) -> list[str]:
     if len(seen) <= 1:
         return list(seen)
     return [f"{line} [rows {', '.join(ids)}]" for line, ids in seen.items()]
+
+
+def _precisions(records: Iterable[dict]) -> str:
+    found = sorted({str((r.get("provenance", {}).get("precision") or {}).get("resolved", "?")) for r in records})
+    return ", ".join(found)
 
 
 def _commits(records: Iterable[dict]) -> str:
@@ -108,32 +115,43 @@ def cascade_table(spec: Spec, profile: str, rows: list[ResolvedRow], records: di
     first_ours = ours.get(first_id, {})
     first_paper = rows[0].paper
     has_fvd = "fvd" in metrics
-    header = ["Model"] + [LABELS[m] for m in metrics] + (["N"] if has_fvd else []) \
-        + [f"Paper {LABELS[m]}" for m in metrics]
-    csv_header = ["id", "model"] + metrics + (["fvd_chunks"] if has_fvd else []) \
-        + [f"{m}_ratio" for m in metrics] + [f"paper_{m}" for m in metrics] + [f"paper_{m}_ratio" for m in metrics]
+    paper_metrics = [m for m in metrics if any(r.paper.get(m) is not None for r in rows)]
+    header = ["Model"] + [LABELS[m] for m in metrics] + ["S"] + (["N"] if has_fvd else []) \
+        + [f"Paper {LABELS[m]}" for m in paper_metrics]
+    csv_header = ["id", "model"] + metrics + [f"{m}_ci95" for m in metrics] + ["seeds"] \
+        + (["fvd_chunks"] if has_fvd else []) + [f"{m}_ratio" for m in metrics] \
+        + [f"paper_{m}" for m in paper_metrics] + [f"paper_{m}_ratio" for m in paper_metrics]
     cells, raw = [], []
     for r in rows:
         m = ours.get(r.id)
         values = [m.get(k) if m else None for k in metrics]
+        halves = [m.get(f"{k}_ci95") if m else None for k in metrics]
         ratios = [_ratio(v, first_ours.get(k)) for v, k in zip(values, metrics)]
-        paper = [r.paper.get(k) for k in metrics]
-        paper_ratios = [_ratio(v, first_paper.get(k)) for v, k in zip(paper, metrics)]
+        paper = [r.paper.get(k) for k in paper_metrics]
+        paper_ratios = [_ratio(v, first_paper.get(k)) for v, k in zip(paper, paper_metrics)]
         n = m.get("fvd_chunks") if m and has_fvd else None
-        cells.append([r.name] + [_cell(k, v, q) for k, v, q in zip(metrics, values, ratios)]
-                     + ([str(n) if n is not None else DASH] if has_fvd else [])
-                     + [_cell(k, v, q) for k, v, q in zip(metrics, paper, paper_ratios)])
-        raw.append([r.id, r.name] + values + ([n] if has_fvd else []) + ratios + paper + paper_ratios)
+        S = len(records[r.id]["seeds"]) if r.id in records else None
+        cells.append([r.name] + [_cell(k, v, q, h) for k, v, q, h in zip(metrics, values, ratios, halves)]
+                     + [str(S) if S else DASH] + ([str(n) if n is not None else DASH] if has_fvd else [])
+                     + [_cell(k, v, q) for k, v, q in zip(paper_metrics, paper, paper_ratios)])
+        raw.append([r.id, r.name] + values + halves + [S] + ([n] if has_fvd else []) + ratios + paper + paper_ratios)
 
     recs = [records[r.id] for r in rows if r.id in records]
-    notes = [f"Ratios (×) are to the first row ({rows[0].name}), ours and the paper's; compare ratios, "
-             f"not seconds, across machines."]
+    notes = [f"Ours: mean over S seeds ± the half-width of its 95% t-interval over seeds; ratios (×) are to "
+             f"the first row ({rows[0].name}), ours and the paper's; compare ratios, not seconds, across "
+             f"machines. Verdicts use the paired per-seed ratios (claims.md)."]
     if recs:
-        notes.append(f"Ours: profile {profile}; " + "; ".join(hardware(recs)) + f"; code {_commits(recs)}.")
+        notes.append(f"Ours: profile {profile}; " + "; ".join(hardware(recs)) + f"; precision "
+                     f"{_precisions(recs)}; code {_commits(recs)}.")
+        budget = spec.budget.get(profile)
+        if budget is not None:
+            notes.append(f"Training: an equal compute budget of {budget:.3g} FLOPs per row (steps = budget / the "
+                         f"row's FLOPs per step: " + ", ".join(f"{r.id} {r.config.train.steps}" for r in rows) + ").")
         if has_fvd:
             ids = sorted({rec["metrics"].get("fvd_extractor", "?") for rec in recs})
-            notes.append(f"Our FVD: N = generated 16-frame chunks per row (column N), features {', '.join(ids)}; "
-                         f"FVD at small N is biased upward, so compare rows at equal N.")
+            notes.append(f"Our FVD/KVD: N = generated 16-frame chunks over all seeds of a row (column N), features "
+                         f"{', '.join(ids)}; FVD at small N is biased upward (KVD is not), so compare rows at "
+                         f"equal N.")
     if first_id not in ours and recs:
         notes.append(f"Our ratios need the first row ({first_id}), which has no result.")
     notes.append(HARDWARE.get(spec.experiment, "paper: see the paper for its protocol") + ".")
@@ -226,30 +244,42 @@ def to_latex(t: Table) -> str:
 
 
 def build(spec: Spec, profile: str, results_root: str | Path = "results", overrides: Iterable[str] = ()):
-    """(table, claims markdown or None) for `spec` at `profile`, from its result files."""
+    """(table, claims markdown or None, {row id: seed aggregate}) for `spec` at `profile`, from its
+    result files."""
     rows = resolve(spec, profile, overrides, check=False)  # hashes only; the run validated the rows
-    records, missing = load_results(spec, profile, rows, results_root)
+    by_seed, missing = load_results(spec, profile, rows, results_root)
+    records = {rid: aggregate(spec, seeds) for rid, seeds in by_seed.items()}
     table = (sweep_table if spec.sweep else cascade_table)(spec, profile, rows, records, missing)
     claims_md = None
     if spec.claims:
-        ours = claims_mod.evaluate_claims(spec, claims_mod.values_from_records(spec, records))
+        ours = claims_mod.evaluate_claims(spec, claims_mod.values_from_records(spec, by_seed))
         paper_values = claims_mod.values_from_paper(spec)
-        paper = claims_mod.evaluate_claims(spec, paper_values) if paper_values else None
-        claims_md = claims_mod.render_claims(spec, profile, ours, paper)
-    return table, claims_md
+        paper = claims_mod.evaluate_claims(spec, paper_values, exact=True) if paper_values else None
+        seeds = spec.seeds_at(profile)
+        note = f"Seeds per row: {len(seeds)} ({', '.join(map(str, seeds))})."
+        if "fvd" in spec.metrics and records:
+            n = sorted({rec["metrics"].get("fvd_chunks") // max(len(rec["seeds"]), 1) for rec in records.values()
+                        if isinstance(rec["metrics"].get("fvd_chunks"), int)} if not spec.sweep else set())
+            if n:
+                note += f" FVD/KVD: N = {', '.join(map(str, n))} generated chunks per seed."
+        claims_md = claims_mod.render_claims(spec, profile, ours, paper, note)
+    return table, claims_md, records
 
 
 def write_tables(spec_path: str | Path, profile: str, results_root: str | Path = "results",
                  overrides: Iterable[str] = ()) -> dict[str, Path]:
-    """Write table.md / table.csv / table.tex (and claims.md) next to the result files."""
+    """Write table.md / table.csv / table.tex (and claims.md) next to the result files, and each row's
+    seed aggregate `<row id>.json` (what figures read)."""
     spec = load_spec(spec_path)
-    table, claims_md = build(spec, profile, results_root, overrides)
+    table, claims_md, records = build(spec, profile, results_root, overrides)
     out = results_dir(results_root, spec, profile)
     paths = {
         "md": atomic_write_text(out / "table.md", to_markdown(table)),
         "csv": atomic_write_text(out / "table.csv", to_csv(table)),
         "tex": atomic_write_text(out / "table.tex", to_latex(table)),
     }
+    for rid, record in records.items():
+        atomic_write_json(row_path(results_root, spec, profile, rid), record)
     if claims_md is not None:
         paths["claims"] = atomic_write_text(out / "claims.md", claims_md)
     return paths

@@ -18,6 +18,7 @@ mid-write leaves the previous checkpoint intact.
 
 from __future__ import annotations
 
+import pickle
 import random
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,16 @@ import torch
 from dreamer4.io import atomic_torch_save
 
 FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used: unreadable, truncated, or not a dreamer4 checkpoint;
+    the message names the file and what was expected."""
+
+
+class CheckpointMismatchError(CheckpointError, RuntimeError):
+    """A checkpoint whose weights do not fit the model built from the config (other names or shapes:
+    made at another profile or with other overrides). A RuntimeError too, as `load_state_dict`'s is."""
 
 
 # --------------------------------------------------------------------------- RNG states
@@ -101,10 +112,41 @@ def save_checkpoint(
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", mmap: bool = False) -> dict:
     """Load a checkpoint written by `save_checkpoint` (safe: `weights_only=True`). `mmap`: map the
     tensors from the file instead of reading them (N ranks on a node then share the page cache)."""
-    obj = torch.load(Path(path), map_location=map_location, weights_only=True, mmap=mmap)
+    try:
+        obj = torch.load(Path(path), map_location=map_location, weights_only=True, mmap=mmap)
+    except FileNotFoundError:
+        raise
+    except OSError as e:
+        raise CheckpointError(f"checkpoint {str(path)!r} cannot be read: {e}") from None
+    except (RuntimeError, EOFError, KeyError, ValueError, pickle.UnpicklingError) as e:
+        # What torch.load raises depends on how the file is broken: RuntimeError (cut zip archive),
+        # EOFError (empty), KeyError (not a zip, not a pickle), UnpicklingError (refused globals).
+        first = (str(e).strip().splitlines() or [""])[0].split(". ")[0]  # torch's advice follows
+        raise CheckpointError(f"checkpoint {str(path)!r} is truncated, corrupt or not a torch checkpoint "
+                              f"saved with tensors only ({type(e).__name__}: {first[:200]})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT_VERSION:
-        raise ValueError(f"{path}: not a dreamer4 checkpoint of format {FORMAT_VERSION}")
+        raise CheckpointError(f"checkpoint {str(path)!r} is not a dreamer4 checkpoint of format {FORMAT_VERSION} "
+                              f"(a dict written by save_checkpoint)")
     return obj
+
+
+def load_weights(module: torch.nn.Module, state: dict, where: str) -> None:
+    """`module.load_state_dict(state)` (strict); weights that do not fit raise
+    `CheckpointMismatchError` naming `where` (the checkpoint) and the first differing keys."""
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as e:
+        ours = module.state_dict()
+        missing = [k for k in ours if k not in state]
+        unexpected = [k for k in state if k not in ours]
+        shapes = [f"{k} {tuple(state[k].shape)} ≠ {tuple(ours[k].shape)}" for k in state
+                  if k in ours and hasattr(state[k], "shape") and state[k].shape != ours[k].shape]
+        parts = [f"{what} {items[:3]}{' …' if len(items) > 3 else ''} ({len(items)})"
+                 for what, items in (("missing", missing), ("unexpected", unexpected), ("shapes", shapes)) if items]
+        detail = "; ".join(parts) or str(e).strip().splitlines()[0]
+        raise CheckpointMismatchError(
+            f"{where} does not fit the {type(module).__name__} built from this config "
+            f"({detail}); use the profile and overrides it was trained with") from None
 
 
 def restore(
@@ -115,7 +157,7 @@ def restore(
     rng: bool = True,
 ) -> int:
     """Load model/optimizer (and the global RNG states) from `ckpt`; return its step."""
-    model.load_state_dict(ckpt["model"])
+    load_weights(model, ckpt["model"], f"checkpoint of step {ckpt.get('step')}")
     if optimizer is not None and ckpt.get("optimizer") is not None:
         optimizer.load_state_dict(ckpt["optimizer"])
     if rng:
@@ -126,5 +168,5 @@ def restore(
 def load_model_weights(path: str | Path, model: torch.nn.Module, map_location: str = "cpu") -> dict:
     """Load only the model weights of a checkpoint (e.g. a trained tokenizer for `encode`)."""
     ckpt = load_checkpoint(path, map_location)
-    model.load_state_dict(ckpt["model"])
+    load_weights(model, ckpt["model"], f"checkpoint {str(path)!r}")
     return ckpt

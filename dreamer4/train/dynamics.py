@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamer4.config import Config, ConfigError
+from dreamer4.config import Config, ConfigError, check_context_lengths
 from dreamer4.records import run_record
 from dreamer4.dynamics import DynamicsModel
 from dreamer4.objectives import dynamics_loss
@@ -62,16 +62,9 @@ SKIP_INIT_BATCHES = 8  # batches whose latents set the context-skip gain of a fr
 
 
 def check_lengths(cfg: Config) -> None:
-    """T2 > C whenever long batches are drawn (paper §3.4)."""
-    lc, C = cfg.loader, cfg.dynamics.transformer.context
-    long_used = lc.length_schedule == "long" or lc.long_every > 0
-    if long_used and lc.long_seq_len <= C:
-        raise ConfigError(f"loader.long_seq_len={lc.long_seq_len} must exceed the dynamics context "
-                          f"dynamics.transformer.context={C} (long batches exist so the model does not always "
-                          f"see a start frame inside its window)")
-    sc = cfg.sampling
-    if sc.eval_context > C - 1:
-        raise ConfigError(f"sampling.eval_context={sc.eval_context} must be ≤ C − 1 = {C - 1}")
+    """T2 > C whenever long batches are drawn (paper §3.4); `config.check_context_lengths`, which
+    `load_config` applies too (kept for configs built with `dataclasses.replace`)."""
+    check_context_lengths(cfg)
 
 
 # --------------------------------------------------------------------------- step and eval

@@ -24,8 +24,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dreamer4.config import ConfigError
 from dreamer4.io import atomic_write_json, atomic_write_text
 from dreamer4.train.distributed import is_main
+
+
+class RunConfigError(ConfigError, RuntimeError):
+    """A run folder holds a run of another config: resuming it would mix two configurations. A
+    ConfigError (the CLI prints it as one line) and a RuntimeError (what this raised before)."""
 
 
 def _clean(value: Any) -> Any:
@@ -113,7 +119,7 @@ class RunDir:
         if self.config_path.exists() and self.last_ckpt.exists():
             old = self.config_path.read_text().splitlines()[0]
             if old != text.splitlines()[0]:
-                raise RuntimeError(
+                raise RunConfigError(
                     f"{self.path} holds a run with a different config ({old}); "
                     f"resume with the same config or choose another run folder")
         if not is_main():  # every rank checks the config above; only rank 0 writes

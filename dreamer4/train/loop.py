@@ -1,4 +1,4 @@
-"""The shared training loop: AdamW + warmup/cosine, grad clipping, bf16 autocast, time budget,
+"""The shared training loop: AdamW + warmup/cosine, grad clipping, bf16 autocast, a step budget,
 periodic eval and checkpoints, exact resume. Also the running-RMS loss normaliser (paper §3).
 
 A trainer (e.g. `dreamer4.train.tokenizer`) supplies
@@ -13,22 +13,19 @@ A trainer (e.g. `dreamer4.train.tokenizer`) supplies
 - `extra_modules` — more stateful modules to checkpoint (loss normalisers).
 
 Schedule. Linear warmup over `optim.warmup_steps`, then cosine from `optim.lr` to
-`optim.lr * optim.min_lr_ratio`. The cosine's clock is the run's *progress*:
-`step / train.steps`, or — when `train.time_budget_s` is set — the larger of that and
-`elapsed / time_budget_s`, so a budget-limited run still anneals to the end of its budget
-instead of being cut off at a high learning rate. The price: with a time budget the
-trajectory depends on wall time and is not bit-reproducible; without one it is (and resume
-is exact, tested).
+`optim.lr * optim.min_lr_ratio` by progress `step / train.steps`. Training length is a step count
+(never wall time), so a run is bit-reproducible on one machine and resume is exact (tested); wall
+time is measured and reported beside.
 
-Precision. `train.precision='bf16'` wraps `step_fn` in `torch.autocast(bfloat16)` (on CPUs
-with AMX this is several times faster than fp32 matmuls); parameters, optimizer state and the
-loss reduction stay fp32.
+Precision. `train.precision` is `auto` (bf16 where the device runs it natively, else fp32;
+`dreamer4.train.precision`), or forced `fp32` / `bf16`. bf16 wraps `step_fn` in
+`torch.autocast(bfloat16)`; parameters, optimizer state and the loss reduction stay fp32.
 
 Scaling out (`dreamer4.train.distributed`, docs/scaling.md). Under torchrun the loop wraps the
 model (DDP or FSDP per `train.parallel`), runs `step_fn` *through the wrapper* (never on the bare
 module: that would train one model per rank), gives each rank its B/N rows of every global batch,
-averages the logged metrics (and the RunningRMS statistics) over ranks, shares rank 0's clock
-(so the schedule and the time-budget stop agree), and writes checkpoints and logs on rank 0 only.
+averages the logged metrics (and the RunningRMS statistics) over ranks, and writes checkpoints and
+logs on rank 0 only.
 With one process all of this reduces to the plain loop above.
 """
 
@@ -45,6 +42,7 @@ from torch import nn
 from dreamer4.train import distributed
 from dreamer4.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from dreamer4.train.logging import Progress, RunDir
+from dreamer4.train.precision import resolve_precision
 
 
 class ResumableIterator(Protocol):
@@ -125,7 +123,8 @@ def learning_rate(optim_cfg, step: int, progress: float) -> float:
 
 
 def autocast(precision: str, device: torch.device):
-    if precision == "bf16":
+    """`torch.autocast(bfloat16)` when `precision` (auto / fp32 / bf16) resolves to bf16 on `device`."""
+    if resolve_precision(precision, device) == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
@@ -190,12 +189,6 @@ def train_loop(
         del ckpt
     distributed.barrier()  # every rank has decided fresh-vs-resume before anyone writes
 
-    def progress() -> float:
-        p = step / tc.steps
-        if tc.time_budget_s is not None:
-            p = max(p, elapsed / tc.time_budget_s)
-        return p
-
     def checkpoint() -> None:
         # Gathering is collective (FSDP; every rank's RNG state); writing is rank 0's.
         model_state, optim_state = par.model_state(), par.optimizer_state(optimizer)
@@ -217,19 +210,14 @@ def train_loop(
 
     step_s: dict[str, list[float]] = {}
     bar = Progress(tc.steps, initial=step, desc=desc)
-    last_train, last_eval, stopped_by = {}, {}, "steps"
+    last_train, last_eval = {}, {}
     model.train()
     for m in extra_modules.values():
         m.train()
     while step < tc.steps:
-        if tc.time_budget_s is not None:
-            elapsed = distributed.broadcast_float(elapsed)  # rank 0's clock: same lr, same stop step
-        if tc.time_budget_s is not None and elapsed >= tc.time_budget_s:
-            stopped_by = "time_budget"
-            break
         t0 = time.perf_counter()
         batch = next(batches)
-        lr = learning_rate(cfg.optim, step, progress())
+        lr = learning_rate(cfg.optim, step, step / tc.steps)
         for group in optimizer.param_groups:
             group["lr"] = lr
         with autocast(tc.precision, device):
@@ -260,12 +248,12 @@ def train_loop(
             bar.update(step, **{k: v for k, v in last_eval.items() if k not in ("step", "kind", "time_s")})
         if step % tc.ckpt_every == 0:
             checkpoint()
-        elapsed += time.perf_counter() - t1  # eval and checkpoint time count toward the budget
+        elapsed += time.perf_counter() - t1  # wall time of the run (reported, never decisive)
     if evaluate is not None and last_eval.get("step") != step:
         last_eval = run_eval()
     checkpoint()
     bar.close()
     metrics.close()
     distributed.barrier()  # rank 0's files are complete before any rank returns
-    return {"step": step, "elapsed_s": elapsed, "stopped_by": stopped_by,
+    return {"step": step, "elapsed_s": elapsed, "stopped_by": "steps",
             "last_train": last_train, "last_eval": last_eval, "step_s": step_s}

@@ -1,0 +1,243 @@
+"""The action-generalization spec (`ablations/actgen.yaml`, paper §4.3, `fig:actgen`): strict
+loading, resolution at a profile, and when a stored result is current. Shared by the runner
+(`dreamer4.experiments.actgen`) and the table (`dreamer4.experiments.actgen_report`), which reads
+result files only; docs/actgen.md.
+
+Format: the generic spec shape (`version`, `base`, `profiles`, cumulative `rows`, resolved by
+`dreamer4.experiments.resolve.resolve`) plus three keys of its own: `tokenizer` (the shared tokenizer's
+`train.*` budget), `protocol` (evaluation) and `panels` (the figure's two halves: rows, evaluation
+domains, the zero and full reference rows). Rows may change only the action labels
+(`loader.action_label_frac`, `loader.action_label_domains`); anything else is an error, so two rows
+differ in their labels alone.
+
+A result is current when its config hash and the spec version match (`cascade.staleness`) and it
+was measured under the same protocol (`MEASURE_KEYS`, the context resolved to frames).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+from dreamer4.config import REPO_ROOT, Config, _closest
+from dreamer4.data.episodes import DOMAINS
+from dreamer4.experiments.results import staleness
+from dreamer4.experiments.resolve import resolve
+from dreamer4.experiments.spec import (
+    _ID,
+    ResolvedRow,
+    RowSpec,
+    Spec,
+    SpecError,
+    _check_keys,
+    _fail,
+    _parse_overrides,
+    read_spec_file,
+)
+
+SPEC_PATH = REPO_ROOT / "ablations" / "actgen.yaml"
+TOTAL_HOURS = 2541  # the VPT dataset of the paper's §4.3
+METRICS = ("psnr", "ssim")
+LABEL_KEYS = ("loader.action_label_frac", "loader.action_label_domains")  # all a row may change
+
+TOP_KEYS = ("version", "experiment", "description", "metrics", "base", "profiles", "rows",
+            "tokenizer", "protocol", "panels")
+ROW_KEYS = ("id", "name", "overrides", "paper", "note")
+PAPER_KEYS = ("hours", "psnr_rel", "ssim_rel")
+PANEL_KEYS = ("id", "name", "figure", "eval_domains", "zero", "full", "rows")
+# Protocol: keys that define the measurement (a change re-measures) and table-time keys.
+MEASURE_KEYS = ("horizon", "context", "windows", "seed")
+PROTOCOL_KEYS = MEASURE_KEYS + ("batch", "bootstrap", "sigma")
+
+
+# --------------------------------------------------------------------------- spec
+
+
+@dataclass(frozen=True)
+class Panel:
+    id: str
+    name: str
+    figure: str
+    eval_domains: tuple[str, ...]
+    zero: str
+    full: str
+    rows: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ActgenSpec:
+    spec: Spec  # the generic part (rows, base, profiles), for `resolve` and the result records
+    tokenizer: dict  # profile → `train.*` overrides of the shared tokenizer's training
+    protocol: dict  # the base protocol
+    protocol_profiles: dict  # profile → protocol overrides
+    panels: tuple[Panel, ...]
+
+    def protocol_at(self, profile: str) -> dict:
+        return {**self.protocol, **self.protocol_profiles.get(profile, {})}
+
+
+def _check_protocol(data: Any, where: str, required: bool) -> dict:
+    _check_keys(data, PROTOCOL_KEYS, where, required=PROTOCOL_KEYS if required else ())
+    out = dict(data)
+    for key, value in out.items():
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if key == "context" and value is None:
+            continue
+        if key in ("horizon", "windows", "batch", "bootstrap") and not (ok and isinstance(value, int) and value >= 1):
+            _fail(where, f"{key} must be an integer ≥ 1, got {value!r}")
+        if key == "context" and not (ok and isinstance(value, int) and value >= 0):
+            _fail(where, f"context must be an integer ≥ 0 or null (= dynamics context − 1), got {value!r}")
+        if key == "seed" and not (ok and isinstance(value, int)):
+            _fail(where, f"seed must be an integer, got {value!r}")
+        if key == "sigma" and not (ok and value > 0):
+            _fail(where, f"sigma must be a number > 0, got {value!r}")
+    return out
+
+
+def load_actgen_spec(path: str | Path = SPEC_PATH) -> ActgenSpec:
+    """Read and strictly validate an action-generalization spec (see the module docstring)."""
+    from dreamer4.config import PROFILES
+
+    path = Path(path)
+    data = read_spec_file(path)
+    where = str(path)
+    _check_keys(data, TOP_KEYS, where, required=("version", "experiment", "metrics", "rows", "protocol", "panels"))
+    version = data["version"]
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        _fail(where, f"version must be an integer ≥ 1, got {version!r}")
+    if not isinstance(data["experiment"], str) or not _ID.match(data["experiment"]):
+        _fail(where, f"experiment must be a lower-case identifier, got {data['experiment']!r}")
+    if list(data["metrics"]) != list(METRICS):
+        _fail(where, f"metrics must be {list(METRICS)} (what this runner measures), got {data['metrics']!r}")
+
+    def per_profile(block: Any, bwhere: str) -> dict:
+        block = block or {}
+        if not isinstance(block, dict):
+            _fail(bwhere, f"expected a mapping of profile names, got {block!r}")
+        for name in block:
+            if name not in PROFILES:
+                _fail(bwhere, f"unknown profile {name!r}; {_closest(str(name), PROFILES)}")
+        return block
+
+    base = _parse_overrides(data.get("base"), f"{where}: base")
+    profiles = {p: _parse_overrides(o, f"{where}: profiles.{p}")
+                for p, o in per_profile(data.get("profiles"), f"{where}: profiles").items()}
+    tok = _check_keys(data.get("tokenizer") or {}, ("profiles",), f"{where}: tokenizer")
+    tokenizer = {}
+    for p, o in per_profile(tok.get("profiles"), f"{where}: tokenizer.profiles").items():
+        tokenizer[p] = _parse_overrides(o, f"{where}: tokenizer.profiles.{p}")
+        for key in tokenizer[p]:
+            if not key.startswith("train."):
+                _fail(f"{where}: tokenizer.profiles.{p}", f"{key!r}: only train.* keys may be set for the shared "
+                                                          f"tokenizer (its architecture is the rows' tokenizer.*)")
+    proto = dict(data["protocol"] or {})
+    proto_profiles = per_profile(proto.pop("profiles", None), f"{where}: protocol.profiles")
+    protocol = _check_protocol(proto, f"{where}: protocol", required=True)
+    protocol_profiles = {p: _check_protocol(o, f"{where}: protocol.profiles.{p}", required=False)
+                         for p, o in proto_profiles.items()}
+
+    rows_data = data["rows"]
+    if not isinstance(rows_data, list) or not rows_data:
+        _fail(where, "rows must be a non-empty list")
+    rows, seen = [], set()
+    for i, r in enumerate(rows_data):
+        rwhere = f"{where}: rows[{i}]"
+        _check_keys(r, ROW_KEYS, rwhere, required=("id", "name", "paper"))
+        if not isinstance(r["id"], str) or not _ID.match(r["id"]) or r["id"] in seen:
+            _fail(rwhere, f"id must be a unique lower-case identifier, got {r['id']!r}")
+        seen.add(r["id"])
+        paper = _check_keys(r["paper"], PAPER_KEYS, f"{rwhere}: paper", required=PAPER_KEYS)
+        for key, value in paper.items():
+            if value is not None and (not isinstance(value, (int, float)) or isinstance(value, bool)):
+                _fail(f"{rwhere}: paper", f"{key} must be a number or null, got {value!r}")
+        overrides = _parse_overrides(r.get("overrides"), rwhere)
+        for key in overrides:
+            if key not in LABEL_KEYS:
+                _fail(rwhere, f"override {key!r}: a row may only change the action labels ({', '.join(LABEL_KEYS)}); "
+                              f"put everything else in base/profiles so all models differ in labels alone")
+        rows.append(RowSpec(id=r["id"], name=str(r["name"]), overrides=overrides, paper=dict(paper),
+                            note=str(r.get("note") or "")))
+
+    panels, panel_ids = [], set()
+    for i, p in enumerate(data["panels"] or []):
+        pwhere = f"{where}: panels[{i}]"
+        _check_keys(p, PANEL_KEYS, pwhere, required=PANEL_KEYS)
+        if not isinstance(p["id"], str) or not _ID.match(p["id"]) or p["id"] in panel_ids:
+            _fail(pwhere, f"id must be a unique lower-case identifier, got {p['id']!r}")
+        panel_ids.add(p["id"])
+        doms = p["eval_domains"]
+        if not isinstance(doms, list) or not doms or any(d not in DOMAINS for d in doms) or len(set(doms)) != len(doms):
+            _fail(pwhere, f"eval_domains must be a non-empty list of distinct domains from {DOMAINS}, got {doms!r}")
+        for key in ("zero", "full"):
+            if p[key] not in seen:
+                _fail(pwhere, f"{key}: unknown row {p[key]!r}; {_closest(str(p[key]), seen)}")
+        if not isinstance(p["rows"], list) or not p["rows"]:
+            _fail(pwhere, "rows must be a non-empty list of row ids")
+        for rid in p["rows"]:
+            if rid not in seen:
+                _fail(pwhere, f"unknown row {rid!r}; {_closest(str(rid), seen)}")
+        panels.append(Panel(id=p["id"], name=str(p["name"]), figure=str(p["figure"]), eval_domains=tuple(doms),
+                            zero=p["zero"], full=p["full"], rows=tuple(p["rows"])))
+    if not panels:
+        _fail(where, "panels must be a non-empty list")
+
+    spec = Spec(path=path, version=version, experiment=data["experiment"],
+                description=str(data.get("description") or ""), metrics=METRICS, base=base, profiles=profiles,
+                rows=tuple(rows), sweep=None, claims=())
+    return ActgenSpec(spec=spec, tokenizer=tokenizer, protocol=protocol, protocol_profiles=protocol_profiles,
+                      panels=tuple(panels))
+
+
+def resolve_actgen(spec: ActgenSpec, profile: str, overrides: Iterable[str] = (), check: bool = True) -> list[ResolvedRow]:
+    """Every row at `profile` (generic resolution), plus this experiment's checks: rows differ from
+    the first row in action labels only, and every panel's zero / full rows are 0% / 100% labelled."""
+    rows = resolve(spec.spec, profile, overrides, check=check)
+    from dreamer4.experiments.resolve import config_diff
+
+    where = f"{spec.spec.path} at profile {profile!r}"
+    for row in rows[1:]:
+        extra = [k for k in config_diff(rows[0].config, row.config) if k not in LABEL_KEYS]
+        if extra:  # unreachable through load_actgen_spec; guards hand-built specs
+            _fail(f"{where}: row {row.id!r}", f"differs from {rows[0].id!r} in {extra}, not only in action labels")
+    by_id = {r.id: r for r in rows}
+    for panel in spec.panels:
+        zero, full = by_id[panel.zero].config.loader, by_id[panel.full].config.loader
+        if zero.action_label_frac != 0.0:
+            _fail(f"{where}: panel {panel.id!r}", f"zero row {panel.zero!r} must have no labels "
+                                                  f"(loader.action_label_frac = 0), has {zero.action_label_frac}")
+        if full.action_label_frac != 1.0 or full.action_label_domains is not None:
+            _fail(f"{where}: panel {panel.id!r}", f"full row {panel.full!r} must label every episode of every domain "
+                                                  f"(action_label_frac = 1, action_label_domains = null)")
+    return rows
+
+
+def tokenizer_config(spec: ActgenSpec, rows: list[ResolvedRow], profile: str) -> Config:
+    """The shared tokenizer's training config: the spec's first row (every row agrees on the data
+    and the tokenizer) with `tokenizer.profiles.<profile>` on top."""
+    from dreamer4.experiments.resolve import apply_overrides
+
+    first = rows[0].config
+    return apply_overrides(first, first, spec.tokenizer.get(profile, {}), f"{spec.spec.path}: tokenizer")
+
+
+# --------------------------------------------------------------------------- current results
+
+
+def measured_protocol(protocol: dict, cfg: Config) -> dict:
+    """The protocol values that define a measurement, with the context resolved to frames."""
+    out = {k: protocol[k] for k in MEASURE_KEYS}
+    if out["context"] is None:
+        out["context"] = cfg.dynamics.transformer.context - 1
+    return out
+
+
+def current(record: dict | None, row: ResolvedRow, spec: ActgenSpec, protocol: dict) -> str | None:
+    """None if `record` is a current result of `row` under `protocol`; else why not."""
+    why = staleness(record, row, spec.spec)
+    if why is None:
+        measured = measured_protocol(protocol, row.config)
+        if record.get("protocol") != measured:
+            why = f"protocol changed ({record.get('protocol')} → {measured})"
+    return why
+

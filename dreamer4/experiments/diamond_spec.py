@@ -1,0 +1,137 @@
+"""The offline diamond challenge's spec (`ablations/diamond.yaml`, paper §4.1): its rows (reference
+actors and learned agents), claims and the paper's columns, strictly checked (errors name the spec
+and key), and each row's config. Shared by the runner (`dreamer4.experiments.diamond`) and the
+tables (`dreamer4.experiments.diamond_report`), which read result files only.
+
+Row config order: profile → --config files → spec `base` → `profiles.<profile>` → the `from` row's
+overrides → the row's → command line (`row_config`). Milestone names are the paper's items
+(`PAPER_NAMES`); `MAPPED` are those with a Crafter achievement (docs/tasks.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+
+from dreamer4.config import PROFILES, Config, ConfigError, load_config
+from dreamer4.envs.tasks import MILESTONES
+
+SPEC = Path(__file__).resolve().parents[2] / "ablations" / "diamond.yaml"
+ROW_KINDS = ("random", "contractor", "agent", "imagine")
+PAPER_NAMES = {"log": "Log", "planks": "Planks", "crafting_table": "Crafting table", "stick": "Stick",
+               "wooden_pickaxe": "Wooden pickaxe", "cobblestone": "Cobblestone", "stone_pickaxe": "Stone pickaxe",
+               "iron_ore": "Iron ore", "furnace": "Furnace", "iron_ingot": "Iron ingot",
+               "iron_pickaxe": "Iron pickaxe", "diamond": "Diamond"}
+MAPPED = {m.name: m.achievement for m in MILESTONES if m.mapped}
+
+
+# --------------------------------------------------------------------------- spec
+
+
+_ID = re.compile(r"^[a-z][a-z0-9_]*$")
+
+
+TOP_KEYS = ("version", "experiment", "description", "base", "profiles", "rows", "claims", "paper")
+ROW_KEYS = ("id", "name", "kind", "paper", "overrides", "from")
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    id: str  # names the result file and the claims' rows
+    name: str  # as printed in the tables
+    kind: str  # random | contractor | agent (Phase 2) | imagine (Phase 3)
+    paper: str | None = None  # the paper's column for this agent (None: ours only)
+    overrides: tuple[tuple[str, Any], ...] = ()
+    source: str | None = None  # `from`: the agent row whose Phase 2 run an imagine row starts from
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    rows: tuple[Row, ...]
+    base: tuple[tuple[str, Any], ...]
+    claims: tuple[dict, ...]
+    paper: dict
+    version: int
+    path: str
+    profiles: dict = dataclasses.field(default_factory=dict)  # {profile: overrides after `base`}
+
+    def row(self, rid: str) -> Row:
+        for r in self.rows:
+            if r.id == rid:
+                return r
+        raise ConfigError(f"diamond spec has no row {rid!r}; rows: {', '.join(r.id for r in self.rows)}")
+
+
+def _pairs(mapping: Any, where: str) -> tuple[tuple[str, Any], ...]:
+    if mapping is None:
+        return ()
+    if not isinstance(mapping, dict):
+        raise ConfigError(f"{where}: overrides must be a mapping of dotted keys, got {mapping!r}")
+    return tuple(mapping.items())
+
+
+def load_spec(path: str | Path = SPEC) -> Spec:
+    """Parse and check a diamond spec (see ablations/diamond.yaml); errors name the spec and key."""
+    path = Path(path)
+    data = yaml.safe_load(path.read_text())
+    unknown = set(data) - set(TOP_KEYS)
+    if unknown:
+        raise ConfigError(f"{path}: unknown top-level keys {sorted(unknown)}; valid: {', '.join(TOP_KEYS)}")
+    rows = []
+    for i, r in enumerate(data.get("rows") or []):
+        bad = set(r) - set(ROW_KEYS)
+        if bad or not _ID.match(str(r.get("id", ""))) or "name" not in r or r.get("kind") not in ROW_KINDS:
+            raise ConfigError(f"{path}: row {i} {r!r}: needs an id (lower_snake), a name and a kind in "
+                              f"{ROW_KINDS}; unknown keys {sorted(bad)} (valid: {', '.join(ROW_KEYS)})")
+        rows.append(Row(r["id"], r["name"], r["kind"], r.get("paper"),
+                        _pairs(r.get("overrides"), f"{path} row {r['id']}"), r.get("from")))
+    ids = [r.id for r in rows]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"{path}: row ids must be unique: {ids}")
+    for r in rows:
+        if r.kind == "imagine" and (r.source not in ids or next(x for x in rows if x.id == r.source).kind != "agent"):
+            raise ConfigError(f"{path}: imagine row {r.id!r} needs `from:` naming an agent row")
+        if r.kind in ("random", "contractor") and (r.overrides or r.source):
+            raise ConfigError(f"{path}: reference row {r.id!r} takes no overrides or `from`")
+    paper = data.get("paper") or {}
+    cols = paper.get("columns", [])
+    for table in ("success", "timing"):
+        for item, values in (paper.get(table) or {}).items():
+            if item not in PAPER_NAMES or len(values) != len(cols):
+                raise ConfigError(f"{path}: paper.{table}.{item}: unknown item or not {len(cols)} values")
+    for c in data.get("claims") or []:
+        if c.get("kind") not in ("success", "speed") or c.get("better") not in ids or c.get("worse") not in ids:
+            raise ConfigError(f"{path}: claim {c.get('name')!r} needs kind success|speed and row ids better/worse")
+        bad = [m for m in c.get("milestones", []) if m not in MAPPED]
+        if bad or not c.get("milestones"):
+            raise ConfigError(f"{path}: claim {c.get('name')!r}: milestones must be mapped ones, got {bad}")
+    profiles = data.get("profiles") or {}
+    if not isinstance(profiles, dict) or set(profiles) - set(PROFILES):
+        raise ConfigError(f"{path}: profiles must map profile names ({', '.join(PROFILES)}) to overrides, "
+                          f"got {profiles!r}")
+    return Spec(tuple(rows), _pairs(data.get("base"), f"{path} base"), tuple(data.get("claims") or ()),
+                paper, int(data.get("version", 0)), str(path),
+                {k: _pairs(v, f"{path} profiles.{k}") for k, v in profiles.items()})
+
+
+def _as_overrides(pairs: Sequence[tuple[str, Any]]) -> list[str]:
+    # JSON is YAML flow syntax, so `parse_overrides` reads every value back with its type.
+    return [f"{k}={json.dumps(v)}" for k, v in pairs]
+
+
+def row_config(spec: Spec, row: Row | None, profile: str, overrides: Sequence[str] = (),
+               files: Sequence[str | Path] = ()) -> Config:
+    """profile → `files` (--config) → spec `base` → `profiles.<profile>` → `from` row's overrides →
+    row's → command line. `row=None`: the shared base config (data, tokenizer, world model,
+    evaluation settings)."""
+    pairs = list(spec.base) + list(spec.profiles.get(profile, ()))
+    if row is not None and row.source is not None:
+        pairs += list(spec.row(row.source).overrides)
+    if row is not None:
+        pairs += list(row.overrides)
+    return load_config(profile, files=files, overrides=_as_overrides(pairs) + list(overrides))

@@ -1,0 +1,176 @@
+"""`results/scorecard.md`: every claim of the paper's experiments with its verdict, interval, seeds,
+N, commit, CPU and precision — read from result files only (`make scorecard`; `--check` fails when
+the committed page differs from a fresh rendering).
+
+Sources, per profile:
+- the cascade-like specs (`ablations/cascade.yaml`, `cascade_long.yaml`, `nfe.yaml`): their `claims`
+  evaluated on the current per-seed results (`dreamer4.report.tables.build`, the rules of
+  docs/cascade.md "Verdicts");
+- action generalization (`results/actgen/<profile>/`): the all-actions vs no-actions gap (paired
+  bootstrap over windows) — "actions help" is reproduced when gap − 1.96 SE > 0, contradicted when
+  gap + 1.96 SE < 0;
+- the diamond challenge (`results/diamond/<profile>/claims.json`): its own verdicts (z-tests).
+A source whose results are missing or not current is listed with the command that makes it; no
+number is ever filled in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+from typing import Iterable
+
+from dreamer4.config import REPO_ROOT
+from dreamer4.io import atomic_write_text
+from dreamer4.report import claims as C
+
+CASCADE_SPECS = (("ablations/cascade.yaml", "make table-ablations"),
+                 ("ablations/cascade_long.yaml", "make table-ablations SPEC=ablations/cascade_long.yaml"),
+                 ("ablations/nfe.yaml", "make figure-nfe"))
+Z95 = 1.959963984540054
+
+
+def _provenance(records: Iterable[dict]) -> str:
+    commits, cpus, precisions = set(), set(), set()
+    for r in records:
+        code = r.get("code_version") or {}
+        commits.add(str(code.get("git_commit") or "?")[:10] + ("+dirty" if code.get("git_dirty") else ""))
+        prov = r.get("provenance") or {}
+        cpus.add(str((prov.get("machine") or {}).get("cpu", "?")))
+        precisions.add(str((prov.get("precision") or {}).get("resolved", "?")))
+    return f"{', '.join(sorted(commits))} · {'; '.join(sorted(cpus))} · {', '.join(sorted(precisions))}"
+
+
+def _cascade_lines(spec_path: str, make: str, profile: str, results: Path) -> list[str]:
+    from dreamer4.experiments.results import aggregate, load_results
+    from dreamer4.experiments.resolve import resolve
+    from dreamer4.experiments.spec import load_spec
+
+    spec = load_spec(REPO_ROOT / spec_path)
+    if not spec.claims:
+        return []
+    by_seed, _ = load_results(spec, profile, resolve(spec, profile, check=False), results)
+    records = {rid: aggregate(spec, seeds) for rid, seeds in by_seed.items()}
+    ours = C.evaluate_claims(spec, C.values_from_records(spec, by_seed))
+    seeds = spec.seeds_at(profile)
+    lines = [f"### {spec.experiment} (`{spec_path}` v{spec.version}) — `{make} PROFILE={profile}`", ""]
+    if not records:
+        return lines + [f"No current results: run `{make} PROFILE={profile}`.", ""]
+    n = sorted({rec["metrics"].get("fvd_chunks", 0) // len(rec["seeds"]) for rec in records.values()
+                if not spec.sweep and isinstance(rec["metrics"].get("fvd_chunks"), int)})
+    lines += [f"Seeds per row: {len(seeds)} ({', '.join(map(str, seeds))}); FVD N per seed: "
+              f"{', '.join(map(str, n)) or 'see the table'}; code · CPU · precision: "
+              f"{_provenance(r for by in by_seed.values() for r in by.values())}.", "",
+              "| claim | verdict | evidence (ratio [95% interval], method, S) |", "|:---|:---|:---|"]
+    for res in ours:
+        lines.append(f"| {res.claim.claim} | **{C.verdict_text(res)}** | "
+                     + "; ".join(C.describe(c) for c in res.checks).replace("|", "/") + " |")
+    counts = C.summary(ours)
+    lines += ["", "Summary: " + ", ".join(f"{k} {v}" for v, k in ((v, counts[v]) for v in C.VERDICTS)
+                                          ) + f" (of {len(ours)}).", ""]
+    return lines
+
+
+def _actgen_lines(profile: str, results: Path) -> list[str]:
+    path = results / "actgen" / profile / "table.csv"
+    lines = [f"### actgen (`ablations/actgen.yaml`) — `make table-actgen PROFILE={profile}`", ""]
+    rows = list(csv.DictReader(path.open())) if path.is_file() else []
+    if not rows:
+        return lines + [f"No results: run `make table-actgen PROFILE={profile}`.", ""]
+    from dreamer4.experiments.actgen_spec import current, load_actgen_spec, resolve_actgen
+    from dreamer4.experiments.results import read_result
+
+    spec = load_actgen_spec()
+    resolved = {r.id: r for r in resolve_actgen(spec, profile, check=False)}
+    stale = {}
+    records = []
+    for rid, row in resolved.items():
+        rec = read_result(results / "actgen" / profile / f"{rid}.json")
+        why = current(rec, row, spec, spec.protocol_at(profile))
+        if why:
+            stale[rid] = why
+        if rec:
+            records.append(rec)
+    if stale:
+        lines += [f"Not current ({'; '.join(sorted(set(stale.values())))[:200]}): run "
+                  f"`make table-actgen PROFILE={profile}`; the last table is not scored.", ""]
+        return lines
+    lines += [f"One model per row (one seed); code · CPU · precision: {_provenance(records)}.", "",
+              "| claim | verdict | evidence |", "|:---|:---|:---|"]
+    for panel in sorted({r["panel"] for r in rows}):
+        r = next(x for x in rows if x["panel"] == panel)
+        for metric in ("psnr", "ssim"):
+            gap, se = float(r[f"{metric}_gap"]), float(r[f"{metric}_gap_se"])
+            lo, hi = gap - Z95 * se, gap + Z95 * se
+            verdict = C.REPRODUCED if lo > 0 else C.CONTRADICTED if hi < 0 else C.INCONCLUSIVE
+            lines.append(f"| {panel}: action labels improve {metric.upper()} (all vs none) | **{verdict}** | "
+                         f"gap {gap:+.4f} [{lo:+.4f}, {hi:+.4f}] (95%, paired bootstrap over {r['windows']} windows) |")
+    return lines + [""]
+
+
+def _diamond_lines(profile: str, results: Path) -> list[str]:
+    path = results / "diamond" / profile / "claims.json"
+    lines = [f"### diamond (`ablations/diamond.yaml`) — `make table-diamond PROFILE={profile}`", ""]
+    if not path.is_file():
+        return lines + [f"No results: run `make table-diamond PROFILE={profile}`.", ""]
+    data = json.loads(path.read_text())
+    from dreamer4.config import config_hash
+    from dreamer4.experiments.diamond_spec import load_spec, row_config
+    from dreamer4.experiments.results import read_result
+
+    spec = load_spec()
+    stale, records = [], []
+    for row in spec.rows:
+        rec = read_result(results / "diamond" / profile / f"{row.id}.json")
+        if rec is None or rec.get("config_hash") != config_hash(row_config(spec, row, profile)):
+            stale.append(row.id)
+        elif rec:
+            records.append(rec)
+    if stale or data.get("spec_version") != spec.version:
+        return lines + [f"Not current (rows {', '.join(stale) or '—'}; spec v{data.get('spec_version')} vs "
+                        f"v{spec.version}): run `make table-diamond PROFILE={profile}`; the last table is not "
+                        f"scored.", ""]
+    lines += [f"Code · CPU · precision: {_provenance(records)}.", "", "| claim | verdict | evidence |",
+              "|:---|:---|:---|"]
+    for c in data["claims"]:
+        lines.append(f"| {c['name']} | **{c['verdict']}** | {c.get('detail', '')} (z = {c.get('z', float('nan')):.2f}) |")
+    return lines + [""]
+
+
+def render(profile: str = "small", results: str | Path = "results") -> str:
+    results = Path(results)
+    out = [f"# Scorecard: the paper's claims at profile `{profile}`", "",
+           "Generated by `make scorecard` from result files only (dreamer4/report/scorecard.py); verdict rules in "
+           "docs/cascade.md \"Verdicts\". A claim is *reproduced* when its 95% interval lies wholly on the paper's "
+           "side of its tolerance, *contradicted* when wholly on the other, *inconclusive* otherwise. Departures "
+           "from the paper: docs/departures.md.", ""]
+    for spec_path, make in CASCADE_SPECS:
+        out += _cascade_lines(spec_path, make, profile, results)
+    out += _actgen_lines(profile, results)
+    out += _diamond_lines(profile, results)
+    return "\n".join(out).rstrip() + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--profile", default="small")
+    p.add_argument("--results", default="results")
+    p.add_argument("--check", action="store_true", help="exit 1 when results/scorecard.md is not current")
+    args = p.parse_args(argv)
+    text = render(args.profile, args.results)
+    path = Path(args.results) / "scorecard.md"
+    if args.check:
+        if not path.is_file() or path.read_text() != text:
+            print(f"{path} is stale: run `make scorecard`", file=sys.stderr)
+            return 1
+        return 0
+    atomic_write_text(path, text)
+    print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
