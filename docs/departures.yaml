@@ -94,7 +94,7 @@ departures:
     switch: dynamics.transformer.temporal_every
     evidence:
       - file: results/ablations/small/claims.md
-        note: '"long context every 4 layers speeds inference" at small (every 2 vs every layer, 120 s rows): fps ×1.13, reproduced'
+        note: '"long context every 4 layers speeds inference" at small (every 2 vs every layer; 4e12 FLOPs/row, S = 2): fps ×1.06 [0.94, 1.19], inconclusive'
       - file: results/ablations_long/small/claims.md
         note: 'same claim at 480 s per row: fps ×1.17, reproduced'
 
@@ -113,7 +113,7 @@ departures:
     switch: train.steps
     evidence:
       - file: results/ablations/small/claims.md
-        note: '120 s per row (lr 3e-4, batch 16, the paper''s d draw): 2 reproduced, 5 not reproduced, 2 inconclusive of 9 claims'
+        note: 'equal FLOP budget 4e12 per row, S = 2 seeds (2026-12-17): 2 reproduced, 1 contradicted, 7 inconclusive of 10 claims (the 120 s wall-clock rows before it: 2 / 5 / 2 of 9)'
       - file: results/ablations_long/small/claims.md
         note: '480 s per row with the fast recipe (lr 1e-3, batch 8, bootstrap_frac 0.25): 4 reproduced, 3 not reproduced, 2 inconclusive'
       - file: docs/cascade.md
@@ -289,7 +289,7 @@ departures:
     switch: loader.length_schedule
     evidence:
       - file: results/ablations/small/claims.md
-        note: 'alternating lengths cut train-step time: ×0.42, reproduced (120 s rows)'
+        note: 'alternating lengths cut train-step time: ×0.41 [0.19, 0.87], reproduced (4e12 FLOPs/row, S = 2)'
       - file: results/ablations_long/small/claims.md
         note: 'same claim at 480 s: ×0.46, reproduced'
 
