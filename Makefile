@@ -12,7 +12,7 @@ RESULTS ?= results
 JOBS    ?= 2
 STAMP   := .venv/.installed
 
-.PHONY: install test bench regress regress-baseline world-model dynamics-vs-copy table-ablations reproduce-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv departures departures-check scorecard scorecard-check
+.PHONY: install test bench golden-model golden-seeds regress regress-baseline world-model dynamics-vs-copy table-ablations reproduce-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv departures departures-check scorecard scorecard-check
 
 install: $(STAMP)
 
@@ -65,6 +65,16 @@ dynamics-vs-copy: install
 	$(PY) -m dreamer4 eval dynamics --profile $(PROFILE) --dynamics runs/$(PROFILE)/dyn-skip-df-compile-s$(SEED) \
 		--out results/dynamics/$(PROFILE)/context_skip_df_compile_seed$(SEED) $(DYN_FAST) seed=$(SEED) \
 		sampling.mean=true sampling.steps=1 sampling.context_signal=0.984375 $(ARGS)
+
+# The golden world model (recipes/golden.yaml, docs/dynamics.md "The golden model"): both domains' data,
+# one tokenizer, then dynamics seed 0 (diffusion-forcing pretraining, shortcut finetuning), scored per
+# domain → results/dynamics/$(PROFILE)/golden/seed0/, exported with its cards to checkpoints/$(PROFILE)/.
+# Resumable. `make golden-seeds` trains and scores the recipe's other seeds on the same tokenizer.
+golden-model: install
+	$(PY) -m dreamer4 golden train --export checkpoints/$(PROFILE)
+
+golden-seeds: install
+	$(PY) -m dreamer4 golden train --seeds 1 2
 
 # The design cascade (tab:ablations): every row at the spec's seeds, an equal FLOP budget per row;
 # resumable, finished (row, seed) pairs are skipped. RESULTS=DIR reproduces into DIR.

@@ -307,6 +307,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_regress_parser(sub)  # `dreamer4 regress check|fps|fvd|baseline-fvd`
 
+    from dreamer4.experiments.golden import add_parser as add_golden_parser
+
+    add_golden_parser(sub)  # `dreamer4 golden train`
+
     enc = sub.add_parser("encode", help="cache a dataset's tokenizer latents")
     _add_common(enc)
     enc.add_argument("--run-dir", default=None, help="tokenizer run folder")

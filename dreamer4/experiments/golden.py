@@ -1,0 +1,251 @@
+"""The golden world model (`make golden-model`, `dreamer4 golden train`): the recipe in
+`recipes/golden.yaml`, trained stage by stage, scored on the holdout of each domain, and exported as the
+bundle the suite ships (`checkpoints/<profile>/`, `dreamer4.world_model`).
+
+Stages (each resumable; a finished one is skipped — the training functions keep their own
+checkpoints and `results.json`):
+1. data: contractor episodes of every recipe domain into one folder (`collect`, per domain);
+2. tokenizer: one tokenizer on all of it, at the recipe's first seed — every dynamics seed shares it
+   (seeds of the recipe are dynamics seeds: `make golden-seeds`);
+3. latents: the dataset encoded by that tokenizer;
+4. pretrain: dynamics with the `pretrain` overrides (diffusion forcing), `seed=S`;
+5. finetune: the same model continued with the `finetune` overrides (shortcut forcing), from the
+   pretrained weights (`train_dynamics(init_from=...)`); its config is the exported model's;
+6. eval: `evaluate_dynamics` per domain and per `eval` mode (sampled at the play settings, mean
+   prediction) → `results/dynamics/<profile>/golden/seed<S>/<domain>-<mode>/rollouts.{json,md}`;
+7. export (`--export DIR`, the shipped bundle for seed 0): weights + cards carrying the recipe,
+   its hash, both training stages, the scores of step 6 with their sampler settings, the data
+   checksum and the recipe's departures from the paper (ids of docs/departures.yaml, with their text).
+
+Why a recipe file rather than a profile: the golden model is one trained artefact with stages that
+override different sections (the tokenizer's steps are not the dynamics'), and its card must point at
+one versioned description of how it was made.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from dreamer4.config import REPO_ROOT, Config, ConfigError, load_config
+
+RECIPE = REPO_ROOT / "recipes" / "golden.yaml"
+RECIPE_KEYS = {"version", "profile", "base", "domains", "tokenizer", "pretrain", "finetune", "eval", "windows",
+               "seeds", "departures"}
+DEPARTURES = REPO_ROOT / "docs" / "departures.yaml"
+
+
+@dataclass(frozen=True)
+class Recipe:
+    path: Path
+    raw: dict
+    sha256: str
+
+    def config(self, *stages: str, seed: int | None = None, extra: tuple[str, ...] = ()) -> Config:
+        """The profile config with `base`, then each named stage's overrides, then `seed=S`, then `extra`."""
+        overrides = list(self.raw.get("base") or [])
+        for stage in stages:
+            overrides += list(self.raw[stage] if stage in self.raw else self.raw["eval"][stage])
+        if seed is not None:  # init, generation noise and data order: independent seeds
+            overrides += [f"seed={seed}", f"loader.seed={seed}"]
+        return load_config(self.raw["profile"], overrides=[*overrides, *extra])
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(self.raw["seeds"])
+
+    @property
+    def domains(self) -> list[str]:
+        return list(self.raw["domains"])
+
+
+def load_recipe(path: str | Path = RECIPE) -> Recipe:
+    path = Path(path)
+    try:
+        text = path.read_text()
+        raw = yaml.safe_load(text)
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(f"recipe {str(path)!r} is not readable YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"recipe {str(path)!r} must be a mapping of {sorted(RECIPE_KEYS)}")
+    unknown = sorted(set(raw) - RECIPE_KEYS)
+    missing = sorted({"profile", "domains", "tokenizer", "pretrain", "finetune", "eval", "seeds"} - set(raw))
+    if unknown or missing:
+        raise ConfigError(f"recipe {str(path)!r}: " + "; ".join(
+            ([f"unknown keys {unknown}"] if unknown else []) + ([f"missing keys {missing}"] if missing else [])))
+    seeds = raw["seeds"]
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool)
+                                                           for s in seeds):
+        raise ConfigError(f"recipe {str(path)!r}: seeds must be a non-empty list of integers, got {seeds!r}")
+    recipe = Recipe(path=path, raw=raw, sha256=hashlib.sha256(text.encode()).hexdigest())
+    for stage in ("tokenizer", "pretrain", "finetune", *raw["eval"]):
+        recipe.config(stage, seed=seeds[0])  # every stage resolves: one-line ConfigError otherwise
+    departure_texts(raw.get("departures") or [])
+    return recipe
+
+
+def departure_texts(ids: list[str]) -> list[dict]:
+    """{id, what} of each departure id, read from docs/departures.yaml (unknown ids are an error)."""
+    entries = {d["id"]: d for d in yaml.safe_load(DEPARTURES.read_text())["departures"]}
+    unknown = [i for i in ids if i not in entries]
+    if unknown:
+        raise ConfigError(f"recipe departures {unknown} are not ids of {DEPARTURES.relative_to(REPO_ROOT)}")
+    return [{"id": i, "what": entries[i]["what"]} for i in ids]
+
+
+class Paths:
+    """Where each stage of one seed lives (runs under the recipe's `runs_dir`)."""
+
+    def __init__(self, recipe: Recipe, seed: int, results: Path):
+        cfg = recipe.config("tokenizer")
+        self.data = cfg.path(cfg.data_dir)
+        runs = cfg.path(cfg.runs_dir)
+        self.tokenizer, self.latents = runs / "tokenizer", runs / "latents"
+        self.pretrain, self.finetune = runs / f"seed{seed}" / "pretrain", runs / f"seed{seed}" / "finetune"
+        self.results = results / "dynamics" / cfg.profile / "golden" / f"seed{seed}"
+
+
+def _log(msg: str) -> None:
+    print(f"[golden] {msg}", flush=True)
+
+
+def _trained(run_dir: Path, cfg: Config) -> bool:
+    from dreamer4.config import config_hash
+
+    path = run_dir / "results.json"
+    return (path.is_file() and (run_dir / "checkpoints" / "last.pt").is_file()
+            and json.loads(path.read_text()).get("config_hash") == config_hash(cfg))
+
+
+def shared_stages(recipe: Recipe) -> Paths:
+    """Data (every domain), tokenizer and latents, at the recipe's first seed."""
+    from dreamer4.data.collect import collect
+    from dreamer4.train.encode import encode_dataset
+    from dreamer4.train.tokenizer import train_tokenizer
+
+    paths = Paths(recipe, recipe.seeds[0], Path("results"))
+    tok_cfg = recipe.config("tokenizer", seed=recipe.seeds[0])
+    for domain in recipe.domains:
+        _log(f"data: {domain} → {paths.data}")
+        collect(tok_cfg, out=paths.data, domain=domain)
+    t0 = time.perf_counter()
+    if not _trained(paths.tokenizer, tok_cfg):
+        _log(f"tokenizer → {paths.tokenizer}")
+        train_tokenizer(tok_cfg, run_dir=paths.tokenizer, data_dir=paths.data)
+    _log(f"latents → {paths.latents} ({time.perf_counter() - t0:.0f}s so far)")
+    encode_dataset(tok_cfg, run_dir=paths.tokenizer, data_dir=paths.data, out=paths.latents)
+    return paths
+
+
+def train_seed(recipe: Recipe, seed: int, results: Path = Path("results")) -> Paths:
+    """Pretrain then finetune one dynamics seed on the shared stages' latents."""
+    from dreamer4.train.dynamics import train_dynamics
+
+    paths = Paths(recipe, seed, results)
+    pre_cfg = recipe.config("pretrain", seed=seed)
+    if not _trained(paths.pretrain, pre_cfg):
+        _log(f"seed {seed}: pretrain → {paths.pretrain}")
+        train_dynamics(pre_cfg, run_dir=paths.pretrain, latents_dir=paths.latents, data_dir=paths.data)
+    fine_cfg = recipe.config("finetune", seed=seed)
+    if not _trained(paths.finetune, fine_cfg):
+        _log(f"seed {seed}: finetune → {paths.finetune}")
+        train_dynamics(fine_cfg, run_dir=paths.finetune, latents_dir=paths.latents, data_dir=paths.data,
+                       init_from=paths.pretrain / "checkpoints" / "last.pt")
+    return paths
+
+
+def eval_seed(recipe: Recipe, seed: int, paths: Paths) -> dict:
+    """Every domain × eval mode of one seed; returns {"<domain>-<mode>": summary}."""
+    from dreamer4.experiments.rollouts import evaluate_dynamics
+
+    scores = {}
+    for domain in recipe.domains:
+        for mode in recipe.raw["eval"]:
+            cfg = recipe.config("finetune", mode, seed=seed, extra=(f"env.domain={domain}",))
+            out = paths.results / f"{domain}-{mode}"
+            path = out / "rollouts.json"
+            record = json.loads(path.read_text()) if path.is_file() else None
+            if record is None or record.get("dynamics", {}).get("checkpoint_sha256") != _sha256(
+                    paths.finetune / "checkpoints" / "last.pt"):
+                _log(f"seed {seed}: eval {domain} {mode} → {out}")
+                record = evaluate_dynamics(cfg, paths.tokenizer, paths.finetune, paths.latents, paths.data, out,
+                                           windows=int(recipe.raw.get("windows", 128)))
+            scores[f"{domain}-{mode}"] = summary(record, cfg)
+    return scores
+
+
+def _sha256(path: Path) -> str | None:
+    from dreamer4.world_model import sha256_file
+
+    return sha256_file(path) if path.is_file() else None
+
+
+def summary(record: dict, cfg: Config) -> dict:
+    """The card's view of one rollouts.json: sampler settings and the headline scores."""
+    c, lr = record["continuation"], record["long_rollout"]
+    return {"sampler": {"steps": cfg.sampling.steps, "mean": cfg.sampling.mean,
+                        "context_signal": cfg.sampling.context_signal},
+            "windows": c["windows"], "context": c["context"], "horizon": c["horizon"],
+            "psnr": c["model"]["psnr"], "ssim": c["model"]["ssim"],
+            "copy_psnr": c["copy_last_frame"]["psnr"], "ceiling_psnr": c["tokenizer_ceiling"]["psnr"],
+            "psnr_gain_db": c["psnr_gain_db"], "psnr_gain_ci95": c["psnr_gain_ci95"],
+            "long_rollout_bounded": lr["bounded"]}
+
+
+def export(recipe: Recipe, seed: int, paths: Paths, scores: dict, out: Path) -> dict:
+    """The shipped bundle of one seed: weights + cards (`dreamer4.world_model.export_world_model`)."""
+    from dreamer4.data.episodes import Dataset
+    from dreamer4.experiments.measure import dataset_checksum
+    from dreamer4.world_model import export_world_model
+
+    data = dataset_checksum(Dataset.open(paths.data))
+    recipe_info = {"file": str(recipe.path.relative_to(REPO_ROOT)), "sha256": recipe.sha256, "seed": seed,
+                   "departures": departure_texts(recipe.raw.get("departures") or [])}
+    pre = json.loads((paths.pretrain / "results.json").read_text())
+    common = {"description": f"golden {recipe.raw['profile']} world model, recipe seed {seed}",
+              "recipe": recipe_info, "data_checksum": data, "domains": recipe.domains}
+    extra = {"tokenizer": common,
+             "dynamics": {**common, "scores": scores,
+                          "stages": {"pretrain": {k: pre.get(k) for k in ("config_hash", "steps", "train_time_s")},
+                                     "finetune": str(paths.finetune)}}}
+    return export_world_model(paths.tokenizer, paths.finetune, out, card_extra=extra)
+
+
+def run(recipe_path: str | Path = RECIPE, seeds: list[int] | None = None, export_to: str | Path | None = None,
+        results: str | Path = "results") -> dict:
+    """`dreamer4 golden train`: shared stages, then each seed (train, eval); export the first."""
+    recipe = load_recipe(recipe_path)
+    seeds = recipe.seeds[:1] if seeds is None else seeds
+    t0 = time.perf_counter()
+    shared_stages(recipe)
+    _log(f"shared stages done in {time.perf_counter() - t0:.0f}s")
+    out = {}
+    for seed in seeds:
+        t1 = time.perf_counter()
+        paths = train_seed(recipe, seed, Path(results))
+        out[seed] = eval_seed(recipe, seed, paths)
+        _log(f"seed {seed}: trained and scored in {time.perf_counter() - t1:.0f}s: " + "; ".join(
+            f"{k} {v['psnr']:.2f} dB vs copy {v['copy_psnr']:.2f} (gain {v['psnr_gain_db']:+.2f} "
+            f"[{v['psnr_gain_ci95'][0]:+.2f}, {v['psnr_gain_ci95'][1]:+.2f}])" for k, v in out[seed].items()))
+        if export_to is not None and seed == seeds[0]:
+            export(recipe, seed, paths, out[seed], Path(export_to))
+            _log(f"seed {seed}: exported → {export_to}")
+    _log(f"done in {time.perf_counter() - t0:.0f}s")
+    return out
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("golden", help="the golden world model (recipes/golden.yaml)").add_subparsers(
+        dest="sub", required=True)
+    t = p.add_parser("train", help="data, tokenizer, latents, then each seed's dynamics and scores (resumable)")
+    t.add_argument("--recipe", default=str(RECIPE), help="recipe file (default: recipes/golden.yaml)")
+    t.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
+                   help="dynamics seeds (default: the recipe's first)")
+    t.add_argument("--export", default=None, metavar="DIR", help="write the first seed's bundle here")
+    t.add_argument("--results", default="results", help="results root (default: %(default)s)")
+    t.set_defaults(func=lambda a: run(a.recipe, a.seeds, a.export, a.results))
