@@ -25,7 +25,8 @@ finetune: [objective.shortcut=true, train.steps=1000]
 eval:
   sampled: [sampling.steps=4]
   mean: [sampling.mean=true, sampling.steps=1, sampling.context_signal=0.984375]
-windows: 128
+# evaluate_dynamics's holdout protocol per domain (the defaults: docs/dynamics.md "Quality").
+protocol: {windows: 128, context: 8, horizon: 16, long_windows: 8, long_frames: 128}
 seeds: [0, 1, 2]
 # Departures from the paper this model carries (ids of docs/departures.yaml; the card lists their text).
 departures: [crafter_for_minecraft, scripted_contractor, nether_reskin, scaled_sizes, small_interleave,

@@ -35,8 +35,10 @@ import yaml
 from dreamer4.config import REPO_ROOT, Config, ConfigError, load_config
 
 RECIPE = REPO_ROOT / "recipes" / "golden.yaml"
-RECIPE_KEYS = {"version", "profile", "base", "domains", "tokenizer", "pretrain", "finetune", "eval", "windows",
+RECIPE_KEYS = {"version", "profile", "base", "domains", "tokenizer", "pretrain", "finetune", "eval", "protocol",
                "seeds", "departures"}
+# `evaluate_dynamics`'s holdout protocol (docs/dynamics.md "Quality"); a recipe's `protocol` may change it.
+PROTOCOL = {"windows": 128, "context": 8, "horizon": 16, "long_windows": 8, "long_frames": 128}
 DEPARTURES = REPO_ROOT / "docs" / "departures.yaml"
 
 
@@ -63,6 +65,10 @@ class Recipe:
     def domains(self) -> list[str]:
         return list(self.raw["domains"])
 
+    @property
+    def protocol(self) -> dict:
+        return {**PROTOCOL, **(self.raw.get("protocol") or {})}
+
 
 def load_recipe(path: str | Path = RECIPE) -> Recipe:
     path = Path(path)
@@ -85,6 +91,10 @@ def load_recipe(path: str | Path = RECIPE) -> Recipe:
     recipe = Recipe(path=path, raw=raw, sha256=hashlib.sha256(text.encode()).hexdigest())
     for stage in ("tokenizer", "pretrain", "finetune", *raw["eval"]):
         recipe.config(stage, seed=seeds[0])  # every stage resolves: one-line ConfigError otherwise
+    bad = sorted(set(recipe.protocol) - set(PROTOCOL))
+    if bad or not all(isinstance(v, int) and v > 0 for v in recipe.protocol.values()):
+        raise ConfigError(f"recipe {str(path)!r}: protocol takes positive integers for {sorted(PROTOCOL)}, "
+                          f"got {raw.get('protocol')!r}")
     departure_texts(raw.get("departures") or [])
     return recipe
 
@@ -170,11 +180,11 @@ def eval_seed(recipe: Recipe, seed: int, paths: Paths) -> dict:
             out = paths.results / f"{domain}-{mode}"
             path = out / "rollouts.json"
             record = json.loads(path.read_text()) if path.is_file() else None
-            if record is None or record.get("dynamics", {}).get("checkpoint_sha256") != _sha256(
+            if record is None or record["provenance"].get("dynamics", {}).get("checkpoint_sha256") != _sha256(
                     paths.finetune / "checkpoints" / "last.pt"):
                 _log(f"seed {seed}: eval {domain} {mode} → {out}")
                 record = evaluate_dynamics(cfg, paths.tokenizer, paths.finetune, paths.latents, paths.data, out,
-                                           windows=int(recipe.raw.get("windows", 128)))
+                                           **recipe.protocol)
             scores[f"{domain}-{mode}"] = summary(record, cfg)
     return scores
 
@@ -204,7 +214,8 @@ def export(recipe: Recipe, seed: int, paths: Paths, scores: dict, out: Path) -> 
     from dreamer4.world_model import export_world_model
 
     data = dataset_checksum(Dataset.open(paths.data))
-    recipe_info = {"file": str(recipe.path.relative_to(REPO_ROOT)), "sha256": recipe.sha256, "seed": seed,
+    where = recipe.path.resolve()
+    recipe_info = {"file": str(where.relative_to(REPO_ROOT) if where.is_relative_to(REPO_ROOT) else where), "sha256": recipe.sha256, "seed": seed,
                    "departures": departure_texts(recipe.raw.get("departures") or [])}
     pre = json.loads((paths.pretrain / "results.json").read_text())
     common = {"description": f"golden {recipe.raw['profile']} world model, recipe seed {seed}",

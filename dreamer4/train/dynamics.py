@@ -143,7 +143,9 @@ def fit_dynamics(cfg: Config, run_dir: str | Path, batches, holdout: dict, devic
         # data-dependent init from the stream's first batches, read without advancing it
         if not isinstance(batches, BatchStream):
             raise TypeError("dynamics.context_skip=true initialises from the data: batches must be a BatchStream")
-        model.init_context_skip(torch.cat([batches.batch_fn(i)["z"].float() for i in range(SKIP_INIT_BATCHES)]))
+        zs = [batches.batch_fn(i)["z"].float() for i in range(SKIP_INIT_BATCHES)]
+        T = min(z.shape[1] for z in zs)  # short and long batches alike (the schedule may draw both)
+        model.init_context_skip(torch.cat([z[:, :T] for z in zs]))
     if cfg.train.compile:
         model.compile_for_training()  # the compile (a minute or two on 2 cores) counts toward the time budget
     norm = RunningRMS(tuple(LOSS_SCALES), rate=cfg.objective.loss_rms_rate).to(device)

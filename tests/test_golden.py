@@ -1,0 +1,94 @@
+"""The golden-model pipeline (`dreamer4.experiments.golden`) end to end at the smoke profile: both
+domains' data, one tokenizer, diffusion-forcing pretraining then shortcut finetuning, per-domain scores,
+the exported bundle and its cards; a rerun skips every stage; bad recipes get one-line errors."""
+
+import json
+
+import pytest
+import yaml
+
+from dreamer4.config import ConfigError
+from dreamer4.experiments import golden as G
+from dreamer4.world_model import load_world_model
+
+
+def _recipe(tmp_path, **changes) -> str:
+    raw = {
+        "version": 1, "profile": "smoke",
+        "base": [f"data_dir={tmp_path}/data", f"runs_dir={tmp_path}/runs", "dynamics.context_skip=true",
+                 "train.threads=1"],
+        "domains": ["overworld", "nether"],
+        "tokenizer": ["train.steps=4"],
+        "pretrain": ["objective.shortcut=false", "train.steps=4"],
+        "finetune": ["objective.shortcut=true", "train.steps=2"],
+        "eval": {"sampled": ["sampling.steps=2"],
+                 "mean": ["sampling.mean=true", "sampling.steps=1", "sampling.context_signal=0.984375"]},
+        "protocol": {"windows": 2, "context": 2, "horizon": 3, "long_windows": 1, "long_frames": 6},
+        "seeds": [0, 1],
+        "departures": ["context_skip", "df_recipe_vs_copy"],
+    }
+    raw.update(changes)
+    path = tmp_path / "recipe.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("golden")
+    recipe = _recipe(root)
+    scores = G.run(recipe, export_to=root / "bundle", results=root / "results")
+    return root, recipe, scores
+
+
+def test_every_domain_and_mode_is_scored_against_copy(trained):
+    root, _, scores = trained
+    assert sorted(scores[0]) == ["nether-mean", "nether-sampled", "overworld-mean", "overworld-sampled"]
+    for key, s in scores[0].items():
+        assert s["windows"] == 2 and s["horizon"] == 3
+        lo, hi = s["psnr_gain_ci95"]
+        assert lo <= s["psnr_gain_db"] <= hi
+        assert s["sampler"]["mean"] == key.endswith("mean")
+        rollouts = json.loads((root / "results/dynamics/smoke/golden/seed0" / key / "rollouts.json").read_text())
+        assert rollouts["config"]["env"]["domain"] == key.split("-")[0]
+
+
+def test_bundle_loads_with_cards_naming_recipe_stages_scores_and_departures(trained):
+    root, _, scores = trained
+    wm = load_world_model(root / "bundle")
+    card = wm.cards["dynamics"]
+    assert wm.cfg.objective.shortcut and wm.cfg.dynamics.context_skip  # the finetuned model is shipped
+    assert card["stages"]["pretrain"]["steps"] == 4 and card["steps"] == 2
+    assert card["scores"] == json.loads(json.dumps(scores[0]))
+    assert [d["id"] for d in card["recipe"]["departures"]] == ["context_skip", "df_recipe_vs_copy"]
+    assert card["domains"] == ["overworld", "nether"] and len(card["data_checksum"]) == 64
+    assert wm.cards["tokenizer"]["data_checksum"] == card["data_checksum"]
+
+
+def test_rerun_skips_every_stage(trained, capsys):
+    root, recipe, scores = trained
+    capsys.readouterr()
+    again = G.run(recipe, results=root / "results")
+    out = capsys.readouterr().out
+    assert again == scores
+    assert "tokenizer →" not in out and "pretrain →" not in out and "eval " not in out
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"seeds": []}, "seeds must be a non-empty list"),
+    ({"seeds": [0, "a"]}, "seeds must be a non-empty list"),
+    ({"stages": 1}, "unknown keys ['stages']"),
+    ({"pretrain": ["objective.shortcutt=false"]}, "objective.shortcutt"),
+    ({"protocol": {"windows": 0}}, "protocol takes positive integers"),
+    ({"departures": ["no_such_departure"]}, "no_such_departure"),
+])
+def test_bad_recipes_are_one_line_errors(tmp_path, change, message):
+    with pytest.raises(ConfigError) as e:
+        G.load_recipe(_recipe(tmp_path, **change))
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_the_shipped_recipe_resolves():
+    recipe = G.load_recipe()
+    assert recipe.domains == ["overworld", "nether"] and len(recipe.seeds) >= 3
+    assert not recipe.config("pretrain").objective.shortcut and recipe.config("finetune").objective.shortcut
