@@ -4,12 +4,13 @@
 # every spec (docs/cascade.md): `version`, `experiment`, `base`, `profiles` and an ordered list of
 # `rows`, each row's overrides applied on top of the previous row (cumulative). Resolution, per
 # profile: profile config → `base` → `profiles.<profile>` → row 1 → row 2 → …
-# Three keys are this experiment's own:
+# Four keys are this experiment's own:
 #   tokenizer  `train.*` overrides for the one shared tokenizer (its own budget; rows' `train.*`
 #              is the dynamics models' budget)
 #   protocol   how every model is evaluated (per-profile values under `protocol.profiles`)
 #   panels     the two halves of fig:actgen: which rows, evaluated on which holdout domain,
 #              normalised between which zero (no actions) and full (all actions) rows
+#   claims     the rules the verdicts are read by, fixed here before any run (docs/actgen.md "Verdicts")
 #
 # Every model trains on the same videos (both domains, the same tokenizer, the same latents); rows
 # may change only `loader.action_label_frac` and `loader.action_label_domains` (checked), so a
@@ -18,8 +19,10 @@
 # dataset"), never a random subset. Hours are frames: a fraction f of the 2541 hours is the prefix
 # of episodes holding the nearest to f of the train frames; what was realised is recorded per row.
 #
-# Bump `version` when the measurement protocol changes in a way `protocol` does not capture.
-version: 1
+# Bump `version` when the measurement protocol or a verdict rule changes in a way `protocol` does
+# not capture. v2: three-way verdicts from the `level` bootstrap interval (was: a gap below `sigma`
+# standard errors is "not resolved"), and `claims`.
+version: 2
 experiment: actgen
 description: >-
   Action generalization (fig:actgen): PSNR/SSIM of 16-step action-conditioned generations from
@@ -54,7 +57,7 @@ protocol:
   batch: 64       # windows generated at once
   seed: 0         # generation noise; the same noise for every model (paired comparison)
   bootstrap: 2000 # paired bootstrap resamples over windows (table time)
-  sigma: 2.0      # a gap m100 − m0 below sigma bootstrap standard errors is "not resolved"
+  level: 0.95     # coverage of the percentile intervals every verdict is read from (table time)
   profiles:
     smoke: {windows: 4, bootstrap: 200}
     gpu: {windows: 256}
@@ -125,3 +128,35 @@ panels:
     zero: actions_0h
     full: actions_all
     rows: [actions_0h, overworld_only, actions_all]
+
+# Claims: each is decided by the `protocol.level` paired-bootstrap interval over the panel's windows
+# (percentile), never by a point value: reproduced when the interval lies wholly above `threshold`,
+# contradicted when wholly below, inconclusive otherwise.
+#   gain_above  m(row) − m(zero) > threshold, in the metric's units (dB for PSNR). On the full row
+#               with threshold 0 it is the gap claim "action labels help" (the table's gap verdict).
+#   rel_above   rel(row) = (m − m_zero)/(m_full − m_zero) > threshold. rel is undefined where the gap
+#               may be ≤ 0, so the claim is "not evaluated" unless the panel's gap is reproduced.
+# The rel claims: every row whose paper value the text of §4.3 states above 50% (10 h: 53% / 75%,
+# 100 h: 85% / 100%, overworld only on the Nether and End: 76% / 80%) "recovers more than half of the
+# all-action gain". One training seed per row: the intervals cover evaluation noise only.
+claims:
+  - {id: amount_gap_psnr, name: "action labels improve PSNR (all vs no actions)",
+     panel: amount, row: actions_all, metric: psnr, expect: gain_above, threshold: 0}
+  - {id: amount_gap_ssim, name: "action labels improve SSIM (all vs no actions)",
+     panel: amount, row: actions_all, metric: ssim, expect: gain_above, threshold: 0}
+  - {id: extrapolation_gap_psnr, name: "action labels improve nether PSNR (all vs no actions)",
+     panel: extrapolation, row: actions_all, metric: psnr, expect: gain_above, threshold: 0}
+  - {id: extrapolation_gap_ssim, name: "action labels improve nether SSIM (all vs no actions)",
+     panel: extrapolation, row: actions_all, metric: ssim, expect: gain_above, threshold: 0}
+  - {id: h10_half_psnr, name: "10 h of actions recover more than half of the all-action PSNR gain",
+     panel: amount, row: actions_10h, metric: psnr, expect: rel_above, threshold: 0.5}
+  - {id: h10_half_ssim, name: "10 h of actions recover more than half of the all-action SSIM gain",
+     panel: amount, row: actions_10h, metric: ssim, expect: rel_above, threshold: 0.5}
+  - {id: h100_half_psnr, name: "100 h of actions recover more than half of the all-action PSNR gain",
+     panel: amount, row: actions_100h, metric: psnr, expect: rel_above, threshold: 0.5}
+  - {id: h100_half_ssim, name: "100 h of actions recover more than half of the all-action SSIM gain",
+     panel: amount, row: actions_100h, metric: ssim, expect: rel_above, threshold: 0.5}
+  - {id: overworld_half_psnr, name: "overworld actions recover more than half of the all-action PSNR gain on the nether",
+     panel: extrapolation, row: overworld_only, metric: psnr, expect: rel_above, threshold: 0.5}
+  - {id: overworld_half_ssim, name: "overworld actions recover more than half of the all-action SSIM gain on the nether",
+     panel: extrapolation, row: overworld_only, metric: ssim, expect: rel_above, threshold: 0.5}

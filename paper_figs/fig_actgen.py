@@ -5,10 +5,11 @@ Input: `results/actgen/<profile>/<row>.json` for every row of `ablations/actgen.
 `make table-actgen` (`dreamer4.experiments.actgen`). Output: `<out>/<profile>/fig_actgen.{png,pdf}`.
 
 The relative score is the table's: rel = (m − m_none)/(m_all − m_none) on the panel's windows,
-with the paired-bootstrap 95% interval over windows (`actgen_report.relative_scores`, the protocol's
-`bootstrap`, `sigma`, `seed`). Where the gap m_all − m_none is not resolved (≤ sigma standard
-errors), our points are left out and the panel says so, as the table does. The paper's values
-(those its text states; the figure's are not in the source) are hollow markers / hatched bars.
+with the paired-bootstrap percentile interval over windows (`actgen_report.relative_scores`, the
+protocol's `bootstrap`, `level`, `seed`). rel is defined only where the gap m_all − m_none is
+reproduced (its interval wholly above 0); where it is inconclusive or contradicted, our points are
+left out and the panel gives the gap with its interval and verdict, as the table does. The paper's
+values (those its text states; the figure's are not in the source) are hollow markers / hatched bars.
 
     python -m paper_figs.fig_actgen --profile small [--results results] [--out results/figures]
 """
@@ -34,15 +35,19 @@ def _share(x: float) -> str:
 
 def panel_scores(panel, records: dict, protocol: dict) -> dict:
     """{metric: actgen_report.relative_scores(...)} over the panel's rows and evaluation domains."""
-    from dreamer4.experiments.actgen_report import relative_scores
+    from dreamer4.experiments.actgen_report import per_window, relative_scores
 
-    def per_window(rid: str, m: str) -> np.ndarray:
-        d = records[rid]["metrics"]["domains"]
-        return np.concatenate([np.asarray(d[dom][f"{m}_per_window"], float) for dom in panel.eval_domains])
-
-    return {m: relative_scores({rid: per_window(rid, m) for rid in panel.rows}, panel.zero, panel.full,
-                               resamples=protocol["bootstrap"], sigma=protocol["sigma"], seed=protocol["seed"])
+    return {m: relative_scores({rid: per_window(records[rid], panel, m) for rid in panel.rows}, panel.zero,
+                               panel.full, resamples=protocol["bootstrap"], level=protocol["level"],
+                               seed=protocol["seed"])
             for m in METRICS}
+
+
+def _defined(s: dict) -> bool:
+    """rel is defined (plotted) only when the panel's gap is reproduced."""
+    from dreamer4.report.claims import REPRODUCED
+
+    return s["gap_verdict"] == REPRODUCED
 
 
 def load(results: str | Path = "results", profile: str = "small", overrides=()) -> dict:
@@ -66,9 +71,10 @@ def load(results: str | Path = "results", profile: str = "small", overrides=()) 
     return {"profile": profile, "panels": panels, "records": records, "protocol": protocol}
 
 
-def _unresolved_note(scores: dict) -> str:
-    lines = [f"{LABELS[m]}: not resolved at this scale (gap {s['gap']:.3g}{UNITS[m]} ± {s['gap_se']:.2g})"
-             for m, s in scores.items() if not s["resolved"]]
+def _undefined_note(scores: dict) -> str:
+    lines = [f"{LABELS[m]}: gap {s['gap_verdict']} ({s['gap']:+.3g}{UNITS[m]} "
+             f"[{s['gap_low']:+.3g}, {s['gap_high']:+.3g}]): rel. undefined"
+             for m, s in scores.items() if not _defined(s)]
     return "\n".join(lines)
 
 
@@ -85,7 +91,7 @@ def plot(data: dict):
     x = np.arange(len(rows))
     for j, m in enumerate(METRICS):
         s, col, dx = amount["scores"][m], style.color(m), (j - 0.5) * 0.12
-        if s["resolved"]:
+        if _defined(s):
             rel = np.array([100 * s["rows"][r.id]["rel"] for r in rows])
             lo = np.array([100 * s["rows"][r.id]["rel_low"] for r in rows])
             hi = np.array([100 * s["rows"][r.id]["rel_high"] for r in rows])
@@ -106,7 +112,7 @@ def plot(data: dict):
     ax.set_xlabel("Labelled actions: paper's hours of 2541 / our share of training frames")
     ax.set_ylabel("Relative score (%)")
     ax.set_title("Amount of actions (" + "+".join(amount["panel"].eval_domains) + " holdout)")
-    note = _unresolved_note(amount["scores"])
+    note = _undefined_note(amount["scores"])
     if note:
         ax.text(0.02, 0.98, note, transform=ax.transAxes, ha="left", va="top", fontsize=6.5, color="0.3")
     ax.legend(loc="lower right", ncol=2)
@@ -117,12 +123,13 @@ def plot(data: dict):
     w = 0.36
     for j, m in enumerate(METRICS):
         s, col = extra["scores"][m], style.color(m)
-        if s["resolved"]:
+        if _defined(s):
             e = s["rows"][rid]
             v = 100 * e["rel"]
             bx.bar(j - w / 2, v, w, color=col, yerr=[[v - 100 * e["rel_low"]], [100 * e["rel_high"] - v]])
         else:
-            bx.text(j - w / 2, 4, "not resolved", rotation=90, ha="center", va="bottom", fontsize=6, color="0.3")
+            bx.text(j - w / 2, 4, f"gap {s['gap_verdict']}", rotation=90, ha="center", va="bottom", fontsize=6,
+                    color="0.3")
         p = row.paper.get(f"{m}_rel")
         if p is not None:
             bx.bar(j + w / 2, p, w, facecolor="white", edgecolor=col, hatch=style.PAPER["hatch"])
@@ -144,7 +151,8 @@ def plot(data: dict):
     fig.tight_layout()
     p = next(iter(data["records"].values()))["protocol"]
     fig.text(0.99, 0.0, f"{p['windows']} holdout windows per domain, {p['horizon']}-step generations after "
-             f"{p['context']} context frames; 95% paired-bootstrap intervals; profile {data['profile']}",
+             f"{p['context']} context frames; {100 * data['protocol']['level']:g}% paired-bootstrap intervals; "
+             f"profile {data['profile']}",
              ha="right", va="top", fontsize=6, color="0.35")
     return fig
 

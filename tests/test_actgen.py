@@ -1,6 +1,8 @@
-"""Action generalization (fig:actgen): spec resolution, label counts, normalisation and the
-"not resolved" rule on hand-made numbers, and the whole experiment at the smoke profile."""
+"""Action generalization (fig:actgen): spec resolution, label counts, normalisation, the paired
+bootstrap against a direct computation, the three-way gap and claim verdicts on hand-made numbers,
+and the whole experiment at the smoke profile."""
 
+import csv
 import json
 import re
 import time
@@ -22,9 +24,19 @@ from dreamer4.experiments.actgen_spec import (
     resolve_actgen,
     tokenizer_config,
 )
-from dreamer4.experiments.actgen_report import NOT_RESOLVED, build_table, normalise, relative_scores, resolved, write_tables
+from dreamer4.experiments.actgen_report import (
+    build_table,
+    claims_csv,
+    decide_above,
+    evaluate_claims,
+    normalise,
+    relative_scores,
+    render_claims,
+    write_tables,
+)
 from dreamer4.experiments.resolve import config_diff
 from dreamer4.experiments.spec import SpecError
+from dreamer4.report.claims import CONTRADICTED, INCONCLUSIVE, NOT_EVALUATED, REPRODUCED
 
 AMOUNT = ("actions_0h", "actions_10h", "actions_100h", "actions_1000h", "actions_all")
 
@@ -91,19 +103,58 @@ def _write_spec(tmp_path, edit):
     (lambda d: d["rows"][1]["overrides"].update({"dynamics.registers": 2}), "may only change the action labels"),
     (lambda d: d.update(extra=1), "unknown key 'extra'"),
     (lambda d: d["rows"][0]["overrides"].update({"loader.action_label_fracc": 0.0}), "action_label_frac"),
-    (lambda d: d["panels"][0].update(zero="actions_10h"), "must have no labels"),
-    (lambda d: d["panels"][1].update(full="overworld_only"), "must label every episode"),
+    # (without claims, which would name the new references first)
+    (lambda d: (d["panels"][0].update(zero="actions_10h"), d.pop("claims")), "must have no labels"),
+    (lambda d: (d["panels"][1].update(full="overworld_only"), d.pop("claims")), "must label every episode"),
     (lambda d: d["panels"][1].update(rows=["nope"]), "unknown row 'nope'"),
     (lambda d: d["panels"][1].update(eval_domains=["end"]), "eval_domains"),
     (lambda d: d["tokenizer"]["profiles"]["small"].update({"tokenizer.patch": 4}), "only train.* keys"),
     (lambda d: d["protocol"].update(windows=0), "windows must be an integer"),
     (lambda d: d["protocol"]["profiles"].update(laptop={"windows": 2}), "unknown profile 'laptop'"),
     (lambda d: d["rows"][0]["paper"].pop("hours"), "missing required key 'hours'"),
+    (lambda d: d["protocol"].update(level=1.5), "level must be a number in (0, 1)"),
+    (lambda d: d["protocol"].update(sigma=2.0), "unknown key 'sigma'"),
+    # claims: one line naming the claim and the key
+    (lambda d: d["claims"][4].update(row="actions_5h"), "claims[4]: row: 'actions_5h' is not a row of panel 'amount'"),
+    (lambda d: d["claims"][8].update(row="actions_10h"),
+     "claims[8]: row: 'actions_10h' is not a row of panel 'extrapolation'"),
+    (lambda d: d["claims"][0].update(panel="amonut"), "claims[0]: panel: unknown panel 'amonut'; did you mean 'amount'"),
+    (lambda d: d["claims"][0].update(metric="lpips"), "claims[0]: metric: unknown metric 'lpips'"),
+    (lambda d: d["claims"][0].update(expect="above"), "claims[0]: expect: unknown expectation 'above'"),
+    (lambda d: d["claims"][4].update(threshold="half"), "claims[4]: threshold must be a finite number, got 'half'"),
+    (lambda d: d["claims"][4].update(threshold=True), "claims[4]: threshold must be a finite number, got True"),
+    (lambda d: d["claims"][4].update(threshold=float("nan")), "claims[4]: threshold must be a finite number"),
+    (lambda d: d["claims"][4].update(threshold=50), "claims[4]: threshold of rel_above is a fraction of the all-action "
+                                                    "gain in [0, 1], got 50"),
+    (lambda d: d["claims"][4].update(row="actions_all"), "claims[4]: row: 'actions_all' is a reference of panel"),
+    (lambda d: d["claims"][0].update(row="actions_0h"), "claims[0]: row: 'actions_0h' is the zero reference"),
+    (lambda d: d["claims"][1].update(id="amount_gap_psnr"), "claims[1]: id must be a unique lower-case identifier"),
+    (lambda d: d["claims"][0].pop("threshold"), "claims[0]: missing required key 'threshold'"),
+    (lambda d: d["claims"][0].update(tolerance=0.1), "claims[0]: unknown key 'tolerance'"),
 ])
 def test_spec_is_strict(tmp_path, edit, message):
     path = _write_spec(tmp_path, edit)
-    with pytest.raises(SpecError, match=re.escape(message)):
+    with pytest.raises(SpecError, match=re.escape(message)) as err:
         resolve_actgen(load_actgen_spec(path), "smoke", check=False)
+    assert "\n" not in str(err.value) and str(err.value).startswith(str(path))  # one line, naming the file
+
+
+def test_spec_claims_are_fixed_for_every_stated_value_above_half(spec):
+    """Before any run: a gap claim per panel and metric, and "more than half of the all-action gain"
+    for every row whose paper value the text states above 50% — and for no other row."""
+    claims = {(c.panel, c.row, c.metric): c for c in spec.claims}
+    assert len(claims) == len(spec.claims)
+    for p in spec.panels:
+        for m in ("psnr", "ssim"):
+            gap = claims.pop((p.id, p.full, m))
+            assert (gap.expect, gap.threshold) == ("gain_above", 0.0)
+            for rid in p.rows:
+                stated = spec.spec.row(rid).paper[f"{m}_rel"]
+                if rid not in (p.zero, p.full) and stated is not None and stated > 50:
+                    half = claims.pop((p.id, rid, m))
+                    assert (half.expect, half.threshold) == ("rel_above", 0.5), half
+    assert not claims, claims
+    assert spec.spec.version >= 2 and spec.protocol["level"] == 0.95
 
 
 # --------------------------------------------------------------------------- labels
@@ -148,45 +199,133 @@ def test_label_fraction_applied_per_row(spec, hours_dataset):
 # --------------------------------------------------------------------------- normalisation
 
 
-def test_normalise_and_resolution_rule():
+def test_normalise_and_interval_rule():
     assert normalise(15.0, 10.0, 20.0) == 0.5
     assert normalise(10.0, 10.0, 20.0) == 0.0 and normalise(20.0, 10.0, 20.0) == 1.0
     assert normalise(22.0, 10.0, 20.0) == pytest.approx(1.2)  # above the all-action model is allowed
-    assert resolved(1.0, 0.4, 2.0) and not resolved(1.0, 0.6, 2.0)
-    assert not resolved(0.0, 0.0, 2.0) and not resolved(-1.0, 0.0, 2.0)  # all actions no better: never resolved
-    assert resolved(1e-6, 0.0, 2.0)  # noiseless and positive
+    assert decide_above(0.1, 0.3, 0.0) == REPRODUCED and decide_above(-0.3, -0.1, 0.0) == CONTRADICTED
+    assert decide_above(-0.1, 0.3, 0.0) == INCONCLUSIVE and decide_above(0.0, 0.3, 0.0) == INCONCLUSIVE
+    assert decide_above(0.55, 0.9, 0.5) == REPRODUCED and decide_above(0.1, 0.45, 0.5) == CONTRADICTED
+    assert decide_above(0.4, 0.6, 0.5) == INCONCLUSIVE
 
 
 def test_relative_scores_paired_exact():
     """Per-window noise shared by every model cancels in the paired bootstrap: the gap is exactly
-    2 dB in every resample, so its SE is 0 and the 25% row is 25% with a zero-width interval."""
+    2 dB in every resample, so its interval is the point and the 25% row is 25% with a zero-width interval."""
     base = np.random.default_rng(0).normal(20.0, 5.0, 64)
     r = relative_scores({"zero": base, "mid": base + 0.5, "full": base + 2.0, "over": base + 3.0},
-                        "zero", "full", resamples=500, sigma=2.0)
-    assert r["resolved"] and r["gap"] == pytest.approx(2.0) and r["gap_se"] == pytest.approx(0.0, abs=1e-9)
-    assert r["rows"]["mid"]["rel"] == pytest.approx(0.25)
+                        "zero", "full", resamples=500)
+    assert r["gap_verdict"] == REPRODUCED and r["gap"] == pytest.approx(2.0) and r["level"] == 0.95
+    assert r["gap_low"] == pytest.approx(2.0) and r["gap_high"] == pytest.approx(2.0)
+    assert r["rows"]["mid"]["rel"] == pytest.approx(0.25) and r["rows"]["mid"]["gain"] == pytest.approx(0.5)
     assert r["rows"]["mid"]["rel_low"] == pytest.approx(0.25) and r["rows"]["mid"]["rel_high"] == pytest.approx(0.25)
     assert r["rows"]["over"]["rel"] == pytest.approx(1.5)
     assert r["rows"]["zero"]["rel"] == 0.0 and r["rows"]["full"]["rel"] == 1.0
+    with pytest.raises(ValueError, match="per-window values"):
+        relative_scores({"zero": base, "full": base[:10]}, "zero", "full", resamples=10)
 
 
-def test_relative_scores_not_resolved_within_noise():
+def test_bootstrap_interval_is_the_direct_computation():
+    """The intervals are percentiles of the paired resampled means: the same index draws for every
+    row (numpy's generator seeded with `seed`), computed here directly; and close to the normal
+    approximation gap ± z·sd/√N at this N."""
+    rng = np.random.default_rng(3)
+    N, B, seed, level = 96, 3000, 7, 0.9
+    zero = rng.normal(20.0, 2.0, N)
+    full = zero + 1.0 + rng.normal(0, 1.0, N)
+    mid = zero + 0.6 + rng.normal(0, 1.0, N)
+    r = relative_scores({"zero": zero, "mid": mid, "full": full}, "zero", "full", resamples=B, level=level, seed=seed)
+    idx = np.random.default_rng(seed).integers(N, size=(B, N))
+    gap_b = full[idx].mean(1) - zero[idx].mean(1)
+    gain_b = mid[idx].mean(1) - zero[idx].mean(1)
+    q = [5.0, 95.0]
+    assert [r["gap_low"], r["gap_high"]] == pytest.approx(list(np.percentile(gap_b, q)), rel=1e-12)
+    e = r["rows"]["mid"]
+    assert [e["gain_low"], e["gain_high"]] == pytest.approx(list(np.percentile(gain_b, q)), rel=1e-12)
+    assert r["gap_verdict"] == REPRODUCED and (gap_b > 0).all()
+    assert [e["rel_low"], e["rel_high"]] == pytest.approx(list(np.percentile(gain_b / gap_b, q)), rel=1e-12)
+    assert e["rel"] == pytest.approx((mid.mean() - zero.mean()) / (full.mean() - zero.mean()))
+    d = full - zero
+    half = 1.6448536269514722 * d.std(ddof=1) / np.sqrt(N)  # z at 90%
+    assert r["gap_low"] == pytest.approx(d.mean() - half, abs=0.1 * half)
+    assert r["gap_high"] == pytest.approx(d.mean() + half, abs=0.1 * half)
+
+
+@pytest.mark.parametrize("shift, verdict", [(+0.5, REPRODUCED), (-0.5, CONTRADICTED), (0.0, INCONCLUSIVE)])
+def test_gap_verdict_three_ways(shift, verdict):
+    """A gap whose interval lies wholly above 0 is reproduced, wholly below contradicted, else
+    inconclusive; rel (with its interval) exists only for a reproduced gap."""
     rng = np.random.default_rng(1)
     N = 64
     zero = rng.normal(20.0, 1.0, N)
-    full = zero + rng.normal(0.02, 1.0, N)  # a true gap of 0.02 dB under ~0.125 dB of noise
-    mid = zero + rng.normal(0.01, 1.0, N)
-    r = relative_scores({"zero": zero, "mid": mid, "full": full}, "zero", "full", resamples=2000, sigma=2.0)
-    assert not r["resolved"]
-    assert r["rows"]["mid"]["rel"] is None and r["rows"]["mid"]["mean"] == pytest.approx(mid.mean())
-    d = full - zero  # the bootstrap SE of a mean is std / sqrt(N)
-    assert r["gap_se"] == pytest.approx(d.std() / np.sqrt(N), rel=0.1)
-    # The same noise with a real gap is resolved, and the interval covers the truth.
-    r = relative_scores({"zero": zero, "mid": zero + 1.0 + rng.normal(0, 0.1, N), "full": zero + 2.0 + rng.normal(0, 0.1, N)},
-                        "zero", "full", resamples=2000, sigma=2.0)
-    assert r["resolved"] and r["rows"]["mid"]["rel_low"] < 0.5 < r["rows"]["mid"]["rel_high"]
-    with pytest.raises(ValueError, match="per-window values"):
-        relative_scores({"zero": zero, "full": full[:10]}, "zero", "full", resamples=10, sigma=2.0)
+    noise = rng.normal(0, 1.0, N)
+    full = zero + shift + (noise - noise.mean())  # gap = shift exactly, ~0.125 dB of evaluation noise
+    mid = zero + shift / 2 + rng.normal(0, 0.5, N)
+    r = relative_scores({"zero": zero, "mid": mid, "full": full}, "zero", "full", resamples=2000)
+    assert r["gap"] == pytest.approx(shift, abs=1e-12) and r["gap_verdict"] == verdict
+    assert r["gap_low"] < shift < r["gap_high"]
+    assert r["rows"]["mid"]["mean"] == pytest.approx(mid.mean())
+    rel = r["rows"]["mid"]
+    if verdict == REPRODUCED:
+        assert r["gap_low"] > 0 and rel["rel_low"] < rel["rel"] < rel["rel_high"]
+    else:
+        assert rel["rel"] is None and rel["rel_low"] is None and rel["rel_high"] is None
+        assert (r["gap_high"] < 0) == (verdict == CONTRADICTED)
+
+
+def _claim_scores(spec, shift: dict[str, float], N: int = 64, resamples: int = 1000) -> dict:
+    """Scores of every panel from synthetic per-window values: row = base + shift[row] + noise of mean 0
+    (so the gain is the shift exactly; 0.05 per window for the all-action row, 0.8 for the others)."""
+    rng = np.random.default_rng(5)
+    base = rng.normal(20.0, 3.0, N)
+    noise = {rid: rng.normal(0, 0.05 if rid == "actions_all" else 0.8, N) for rid in shift}
+    vals = {rid: base + s + noise[rid] - noise[rid].mean() for rid, s in shift.items()}
+    vals["actions_0h"] = base
+    return {p.id: {m: relative_scores({rid: vals[rid] for rid in p.rows if rid in vals}, p.zero, p.full,
+                                      resamples=resamples) for m in ("psnr", "ssim")} for p in spec.panels}
+
+
+def test_claims_decided_by_the_interval(spec):
+    """rel above 0.5: reproduced when the interval lies wholly above, contradicted wholly below,
+    inconclusive when it straddles; all of them "not evaluated" when the gap is not reproduced."""
+    shift = {"actions_0h": 0.0, "actions_10h": 1.6, "actions_100h": 0.4, "actions_1000h": 2.0, "actions_all": 2.0,
+             "overworld_only": 1.0}  # rel 0.8 / 0.2 / 1.0 / 0.5
+    results = {r.claim.id: r for r in evaluate_claims(spec, _claim_scores(spec, shift))}
+    verdicts = {k: r.verdict for k, r in results.items()}
+    assert verdicts == {**{f"{p}_gap_{m}": REPRODUCED for p in ("amount", "extrapolation") for m in ("psnr", "ssim")},
+                        "h10_half_psnr": REPRODUCED, "h10_half_ssim": REPRODUCED,
+                        "h100_half_psnr": CONTRADICTED, "h100_half_ssim": CONTRADICTED,
+                        "overworld_half_psnr": INCONCLUSIVE, "overworld_half_ssim": INCONCLUSIVE}
+    h10, ow = results["h10_half_psnr"], results["overworld_half_psnr"]
+    assert h10.low > 0.5 and h10.value == pytest.approx(0.8, abs=0.01) and h10.windows == 64
+    assert ow.low < 0.5 < ow.high and results["h100_half_psnr"].high < 0.5
+    assert results["amount_gap_psnr"].value == pytest.approx(2.0, abs=0.05)  # gain_above: the gap itself
+
+    md = render_claims(spec, "smoke", list(results.values()))
+    assert "- **reproduced** — 10 h of actions recover more than half of the all-action PSNR gain: psnr rel. " \
+           "actions_10h = 80% [" in md
+    assert "(95% paired bootstrap, N = 64 windows, 1000 resamples; expect > 50%) · paper: 53% (reproduced)" in md
+    assert "One training seed per row: the intervals cover evaluation noise only" in md
+    assert "Summary: 6 reproduced, 2 contradicted, 2 inconclusive, 0 not evaluated (of 10)." in md
+    rows = list(csv.DictReader(claims_csv(spec, list(results.values())).splitlines()))
+    assert [r["id"] for r in rows] == [c.id for c in spec.claims]
+    assert rows[4]["verdict"] == REPRODUCED and float(rows[4]["low"]) == h10.low and rows[4]["paper"] == "0.53"
+
+    # The gap not reproduced (all-action model no better / worse): rel is undefined, its claims not evaluated.
+    for full, gap in ((0.0, INCONCLUSIVE), (-2.0, CONTRADICTED)):
+        res = {r.claim.id: r for r in evaluate_claims(spec, _claim_scores(spec, {**shift, "actions_all": full}))}
+        assert res["amount_gap_psnr"].verdict == gap and res["extrapolation_gap_ssim"].verdict == gap
+        half = [r for r in res.values() if r.claim.expect == "rel_above"]
+        assert all(r.verdict == NOT_EVALUATED and r.reason == f"gap {gap}: rel undefined" for r in half)
+        assert all(r.value is None for r in half)
+
+    # A row without a current result: "not evaluated", naming it — never a guessed number.
+    res = {r.claim.id: r for r in evaluate_claims(spec, _claim_scores(spec, {k: v for k, v in shift.items()
+                                                                             if k != "actions_10h"}))}
+    assert res["h10_half_ssim"].verdict == NOT_EVALUATED and res["h10_half_ssim"].reason == "no current result: actions_10h"
+    assert res["h100_half_ssim"].verdict == CONTRADICTED
+    res = evaluate_claims(spec, {}, {"actions_0h": "config changed"})
+    assert all(r.verdict == NOT_EVALUATED and "no current result: actions_0h" in r.reason for r in res)
 
 
 def _fake_record(rid: str, psnr: dict, ssim: dict, episodes: int) -> dict:
@@ -203,7 +342,7 @@ def _fake_record(rid: str, psnr: dict, ssim: dict, episodes: int) -> dict:
 
 def test_table_on_hand_made_records(spec):
     """Amount panel: an exact paired 2 dB / 0.2 gap → percentages; extrapolation panel (nether):
-    the references tie within noise → "not resolved at this scale", never a percentage."""
+    the references tie within noise → "undefined: gap inconclusive", never a percentage."""
     rng = np.random.default_rng(0)
     base = {d: rng.normal(20, 3, 8) for d in ("overworld", "nether")}
     sbase = {d: rng.uniform(0.3, 0.5, 8) for d in ("overworld", "nether")}
@@ -236,13 +375,18 @@ def test_table_on_hand_made_records(spec):
     assert amount[names["actions_10h"]]["Actions (paper)"] == "10 of 2541 h (0.39%)"
     assert amount[names["actions_10h"]]["N"] == "16"
     ow = extra[names["overworld_only"]]
-    assert ow["PSNR rel."] == NOT_RESOLVED and ow["SSIM rel."] == NOT_RESOLVED and ow["Paper SSIM rel."] == "80%"
+    assert ow["PSNR rel."] == ow["SSIM rel."] == "undefined: gap inconclusive" and ow["Paper SSIM rel."] == "80%"
     assert "overworld only" in ow["Actions (ours)"]
     csv = {(r[0], r[1]): dict(zip(table.csv_header, r)) for r in table.csv_rows}
     assert csv[("amount", "actions_all")]["psnr_gap"] == pytest.approx(gap)
-    assert csv[("extrapolation", "overworld_only")]["psnr_resolved"] is False
-    assert csv[("extrapolation", "overworld_only")]["psnr_rel"] is None
-    assert any(NOT_RESOLVED in n and "nether" in n for n in table.notes)
+    amount_all = csv[("amount", "actions_all")]
+    assert amount_all["ssim_gap_verdict"] == REPRODUCED and amount_all["ssim_gap_low"] > 0  # no SSIM noise
+    assert csv[("amount", "actions_10h")]["ssim_gap_verdict"] == REPRODUCED  # the panel's, on every row
+    ex = csv[("extrapolation", "overworld_only")]
+    assert ex["psnr_gap_verdict"] == INCONCLUSIVE and ex["psnr_rel"] is None
+    assert ex["psnr_gap_low"] < 0 < ex["psnr_gap_high"]
+    assert any(n.startswith("Overworld actions, evaluated on the nether, PSNR: gap all − no actions = +0.1 dB [")
+               and n.endswith(": inconclusive.") for n in table.notes)
 
 
 # --------------------------------------------------------------------------- end to end
@@ -306,7 +450,8 @@ def test_smoke_end_to_end(spec, smoke_run):
     for name in ("No actions (0 h)", "Overworld actions only", "Paper PSNR rel."):
         assert name in md
     header = out["csv"].read_text().splitlines()[0]
-    assert header.startswith("panel,id,model") and "psnr_gap_se" in header
+    assert header.startswith("panel,id,model") and "psnr_gap_verdict" in header
+    assert "Summary:" in out["claims_md"].read_text() and out["claims_csv"].read_text().startswith("id,name,panel")
     assert out["tex"].read_text().startswith("% actgen") and "\\begin{tabular}" in out["tex"].read_text()
 
 
@@ -328,7 +473,7 @@ def test_smoke_rerun_skips_current_rows(smoke_run):
     row = resolve_actgen(spec, "smoke", check=False)[0]
     protocol = spec.protocol_at("smoke")
     assert current(records[0], row, spec, protocol) is None
-    assert current(records[0], row, spec, {**protocol, "bootstrap": 5, "sigma": 3.0}) is None
+    assert current(records[0], row, spec, {**protocol, "bootstrap": 5, "level": 0.9}) is None
     assert "protocol changed" in current(records[0], row, spec, {**protocol, "windows": 5})
     assert "config changed" in current(records[0], resolve_actgen(spec, "smoke", ["seed=1"], check=False)[0],
                                        spec, protocol)

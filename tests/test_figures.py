@@ -75,7 +75,7 @@ def _scene(rng, T: int, size: int = 32) -> np.ndarray:
 
 def write_actgen(root: Path) -> None:
     """Every row of `ablations/actgen.yaml` with per-window scores from synthetic frames; each model's
-    generations are the recorded frames plus noise that shrinks with its labels (resolved gaps)."""
+    generations are the recorded frames plus noise that shrinks with its labels (reproduced gaps)."""
     from dreamer4.experiments import actgen as A
     from dreamer4.experiments.cascade import make_record, result_path
     from dreamer4.experiments.windows import Windows, summarise  # actgen: one model per row
@@ -219,6 +219,24 @@ def test_missing_or_stale_input_names_the_command(results, tmp_path, capsys):
     side.write_text(json.dumps({**info, "config_hash": "f" * 12}))
     assert fig_openl.main(["--profile", PROFILE, "--results", str(tmp_path / "stale"), "--out", str(tmp_path)]) == 2
     assert "is not from the current result of actions_0h" in capsys.readouterr().err
+
+
+def test_actgen_figure_plots_rel_only_for_a_reproduced_gap(results):
+    """fig:actgen uses the table's scores (`relative_scores` at the protocol's level): a reproduced
+    gap gives points with intervals; otherwise the panel names the gap's verdict and interval."""
+    from dreamer4.experiments.actgen_report import relative_scores
+    from paper_figs import fig_actgen
+
+    data = fig_actgen.load(results, PROFILE)
+    for panel in data["panels"]:
+        for s in panel["scores"].values():
+            assert s["gap_verdict"] == "reproduced" and s["level"] == data["protocol"]["level"]
+            assert all(e["rel_low"] <= e["rel"] <= e["rel_high"] for e in s["rows"].values())
+    assert fig_actgen._undefined_note(data["panels"][0]["scores"]) == ""
+    base = np.linspace(10.0, 20.0, 16)
+    worse = relative_scores({"z": base, "f": base - 1.0 + 0.1 * np.sin(base)}, "z", "f", resamples=200)
+    note = fig_actgen._undefined_note({"psnr": worse})
+    assert note.startswith("PSNR: gap contradicted (-") and note.endswith("]): rel. undefined")
 
 
 def test_frames_file_round_trip(results):

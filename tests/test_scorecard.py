@@ -32,3 +32,44 @@ def test_measured_claims_show_verdict_interval_and_provenance(tmp_path, monkeypa
     assert scorecard.main(["--profile", "smoke", "--results", str(tmp_path / "results"), "--check"]) == 1
     assert scorecard.main(["--profile", "smoke", "--results", str(tmp_path / "results")]) == 0
     assert scorecard.main(["--profile", "smoke", "--results", str(tmp_path / "results"), "--check"]) == 0
+
+
+def test_actgen_verdicts_are_read_from_the_claims_file(tmp_path):
+    """The actgen section shows the verdicts and intervals `dreamer4 actgen table` wrote (claims.csv),
+    never recomputed: an edited file shows through; a missing or out-of-date one is not scored."""
+    import csv
+
+    from test_figures import write_actgen
+
+    from dreamer4.experiments.actgen_report import write_tables
+
+    results = tmp_path / "results"
+    write_actgen(results)  # synthetic smoke records, current for the spec
+    paths = write_tables("smoke", results_root=results)
+    text = scorecard.render("smoke", results)
+    assert "N = windows per panel: amount 8, extrapolation 4" in text and "one training seed" in text
+    assert "| amount: action labels improve PSNR (all vs no actions) | **reproduced** | gain psnr actions_all = +" in text
+    assert "(95%, paired bootstrap over 8 windows; expect > 0 dB) |" in text
+    assert "10 h of actions recover more than half of the all-action PSNR gain | **" in text and "· paper 53% |" in text
+
+    rows = list(csv.DictReader(paths["claims_csv"].open()))
+    rows[0].update(verdict="contradicted", value="-0.5", low="-0.75", high="-0.25")
+    rows[4].update(verdict="not evaluated", value="", low="", high="", reason="gap inconclusive: rel undefined")
+    with paths["claims_csv"].open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    text = scorecard.render("smoke", results)
+    assert "| **contradicted** | gain psnr actions_all = -0.5 dB [-0.75 dB, -0.25 dB] (95%" in text
+    assert "| **not evaluated (gap inconclusive: rel undefined)** | expect > 50% · paper 53% |" in text
+
+    rows[0]["spec_version"] = "1"  # written under another rule set
+    with paths["claims_csv"].open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    assert "Claims not rendered for the current results" in scorecard.render("smoke", results)
+    paths["claims_csv"].unlink()
+    assert "Claims not rendered for the current results" in scorecard.render("smoke", results)
+    (results / "actgen" / "smoke" / "actions_0h.json").unlink()
+    assert "Not current (no result): run `make table-actgen PROFILE=smoke`" in scorecard.render("smoke", results)

@@ -4,11 +4,13 @@ loading, resolution at a profile, and when a stored result is current. Shared by
 result files only; docs/actgen.md.
 
 Format: the generic spec shape (`version`, `base`, `profiles`, cumulative `rows`, resolved by
-`dreamer4.experiments.resolve.resolve`) plus three keys of its own: `tokenizer` (the shared tokenizer's
-`train.*` budget), `protocol` (evaluation) and `panels` (the figure's two halves: rows, evaluation
-domains, the zero and full reference rows). Rows may change only the action labels
-(`loader.action_label_frac`, `loader.action_label_domains`); anything else is an error, so two rows
-differ in their labels alone.
+`dreamer4.experiments.resolve.resolve`) plus four keys of its own: `tokenizer` (the shared tokenizer's
+`train.*` budget), `protocol` (evaluation), `panels` (the figure's two halves: rows, evaluation
+domains, the zero and full reference rows) and `claims` (the rules a verdict is read by, fixed
+before the run: `ActgenClaim`, evaluated by `dreamer4.experiments.actgen_report`). Rows may change
+only the action labels (`loader.action_label_frac`, `loader.action_label_domains`); anything else is
+an error, so two rows differ in their labels alone. Claims name a known panel, a row of that panel,
+a metric, an expectation (`EXPECTS`) and a finite threshold (a fraction in [0, 1] for `rel_above`).
 
 A result is current when its config hash and the spec version match (`cascade.staleness`) and it
 was measured under the same protocol (`MEASURE_KEYS`, the context resolved to frames).
@@ -16,6 +18,7 @@ was measured under the same protocol (`MEASURE_KEYS`, the context resolved to fr
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
@@ -42,13 +45,17 @@ METRICS = ("psnr", "ssim")
 LABEL_KEYS = ("loader.action_label_frac", "loader.action_label_domains")  # all a row may change
 
 TOP_KEYS = ("version", "experiment", "description", "metrics", "base", "profiles", "rows",
-            "tokenizer", "protocol", "panels")
+            "tokenizer", "protocol", "panels", "claims")
 ROW_KEYS = ("id", "name", "overrides", "paper", "note")
 PAPER_KEYS = ("hours", "psnr_rel", "ssim_rel")
 PANEL_KEYS = ("id", "name", "figure", "eval_domains", "zero", "full", "rows")
+CLAIM_KEYS = ("id", "name", "panel", "row", "metric", "expect", "threshold")
+# gain_above: m(row) − m(zero) > threshold, in the metric's units (the gap claim: row = the panel's full
+# row, threshold 0); rel_above: rel(row) > threshold, a fraction of the all-action gain.
+EXPECTS = ("gain_above", "rel_above")
 # Protocol: keys that define the measurement (a change re-measures) and table-time keys.
 MEASURE_KEYS = ("horizon", "context", "windows", "seed")
-PROTOCOL_KEYS = MEASURE_KEYS + ("batch", "bootstrap", "sigma")
+PROTOCOL_KEYS = MEASURE_KEYS + ("batch", "bootstrap", "level")
 
 
 # --------------------------------------------------------------------------- spec
@@ -66,12 +73,28 @@ class Panel:
 
 
 @dataclass(frozen=True)
+class ActgenClaim:
+    """One claim of §4.3 on one panel, row and metric, decided by the `protocol.level` paired-bootstrap
+    interval over windows (`actgen_report.evaluate_claims`): reproduced when the interval lies wholly
+    above `threshold`, contradicted when wholly below, inconclusive otherwise."""
+
+    id: str
+    name: str
+    panel: str
+    row: str
+    metric: str
+    expect: str  # one of EXPECTS
+    threshold: float
+
+
+@dataclass(frozen=True)
 class ActgenSpec:
     spec: Spec  # the generic part (rows, base, profiles), for `resolve` and the result records
     tokenizer: dict  # profile → `train.*` overrides of the shared tokenizer's training
     protocol: dict  # the base protocol
     protocol_profiles: dict  # profile → protocol overrides
     panels: tuple[Panel, ...]
+    claims: tuple[ActgenClaim, ...] = ()
 
     def protocol_at(self, profile: str) -> dict:
         return {**self.protocol, **self.protocol_profiles.get(profile, {})}
@@ -90,9 +113,39 @@ def _check_protocol(data: Any, where: str, required: bool) -> dict:
             _fail(where, f"context must be an integer ≥ 0 or null (= dynamics context − 1), got {value!r}")
         if key == "seed" and not (ok and isinstance(value, int)):
             _fail(where, f"seed must be an integer, got {value!r}")
-        if key == "sigma" and not (ok and value > 0):
-            _fail(where, f"sigma must be a number > 0, got {value!r}")
+        if key == "level" and not (ok and 0 < value < 1):
+            _fail(where, f"level must be a number in (0, 1) (the intervals' coverage, e.g. 0.95), got {value!r}")
     return out
+
+
+def _check_claim(c: Any, where: str, panels: dict[str, Panel], claim_ids: set) -> ActgenClaim:
+    _check_keys(c, CLAIM_KEYS, where, required=CLAIM_KEYS)
+    if not isinstance(c["id"], str) or not _ID.match(c["id"]) or c["id"] in claim_ids:
+        _fail(where, f"id must be a unique lower-case identifier, got {c['id']!r}")
+    if not isinstance(c["name"], str) or not c["name"].strip():
+        _fail(where, f"name must be a non-empty string, got {c['name']!r}")
+    panel = panels.get(c["panel"])
+    if panel is None:
+        _fail(where, f"panel: unknown panel {c['panel']!r}; {_closest(str(c['panel']), panels)}")
+    if c["row"] not in panel.rows:
+        _fail(where, f"row: {c['row']!r} is not a row of panel {panel.id!r}; {_closest(str(c['row']), panel.rows)}")
+    if c["metric"] not in METRICS:
+        _fail(where, f"metric: unknown metric {c['metric']!r}; {_closest(str(c['metric']), METRICS)}")
+    if c["expect"] not in EXPECTS:
+        _fail(where, f"expect: unknown expectation {c['expect']!r}; {_closest(str(c['expect']), EXPECTS)}")
+    t = c["threshold"]
+    if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
+        _fail(where, f"threshold must be a finite number, got {t!r}")
+    if c["expect"] == "rel_above":
+        if not 0 <= t <= 1:
+            _fail(where, f"threshold of rel_above is a fraction of the all-action gain in [0, 1], got {t!r}")
+        if c["row"] in (panel.zero, panel.full):
+            _fail(where, f"row: {c['row']!r} is a reference of panel {panel.id!r} (rel = 0 / 1 by definition); "
+                         f"rel_above needs another row")
+    if c["expect"] == "gain_above" and c["row"] == panel.zero:
+        _fail(where, f"row: {c['row']!r} is the zero reference of panel {panel.id!r} (its gain is 0 by definition)")
+    return ActgenClaim(id=c["id"], name=c["name"], panel=panel.id, row=c["row"], metric=c["metric"],
+                       expect=c["expect"], threshold=float(t))
 
 
 def load_actgen_spec(path: str | Path = SPEC_PATH) -> ActgenSpec:
@@ -182,11 +235,19 @@ def load_actgen_spec(path: str | Path = SPEC_PATH) -> ActgenSpec:
     if not panels:
         _fail(where, "panels must be a non-empty list")
 
+    claims_data = data.get("claims") or []
+    if not isinstance(claims_data, list):
+        _fail(where, f"claims must be a list, got {claims_data!r}")
+    claims, claim_ids = [], set()
+    for i, c in enumerate(claims_data):
+        claims.append(_check_claim(c, f"{where}: claims[{i}]", {p.id: p for p in panels}, claim_ids))
+        claim_ids.add(claims[-1].id)
+
     spec = Spec(path=path, version=version, experiment=data["experiment"],
                 description=str(data.get("description") or ""), metrics=METRICS, base=base, profiles=profiles,
                 rows=tuple(rows), sweep=None, claims=())
     return ActgenSpec(spec=spec, tokenizer=tokenizer, protocol=protocol, protocol_profiles=protocol_profiles,
-                      panels=tuple(panels))
+                      panels=tuple(panels), claims=tuple(claims))
 
 
 def resolve_actgen(spec: ActgenSpec, profile: str, overrides: Iterable[str] = (), check: bool = True) -> list[ResolvedRow]:

@@ -6,9 +6,8 @@ Sources, per profile:
 - the cascade-like specs (`ablations/cascade.yaml`, `cascade_long.yaml`, `nfe.yaml`): their `claims`
   evaluated on the current per-seed results (`dreamer4.report.tables.build`, the rules of
   docs/cascade.md "Verdicts");
-- action generalization (`results/actgen/<profile>/`): the all-actions vs no-actions gap (paired
-  bootstrap over windows) — "actions help" is reproduced when gap − 1.96 SE > 0, contradicted when
-  gap + 1.96 SE < 0;
+- action generalization (`results/actgen/<profile>/claims.csv`): the verdicts and paired-bootstrap
+  intervals its table wrote (`dreamer4.experiments.actgen_report`, the spec's `claims`), read as they are;
 - the diamond challenge (`results/diamond/<profile>/claims.json`): its own verdicts (z-tests).
 A source whose results are missing or not current is listed with the command that makes it; no
 number is ever filled in.
@@ -30,7 +29,6 @@ from dreamer4.report import claims as C
 CASCADE_SPECS = (("ablations/cascade.yaml", "make table-ablations"),
                  ("ablations/cascade_long.yaml", "make table-ablations SPEC=ablations/cascade_long.yaml"),
                  ("ablations/nfe.yaml", "make figure-nfe"))
-Z95 = 1.959963984540054
 
 
 def _provenance(records: Iterable[dict]) -> str:
@@ -75,10 +73,9 @@ def _cascade_lines(spec_path: str, make: str, profile: str, results: Path) -> li
 
 
 def _actgen_lines(profile: str, results: Path) -> list[str]:
-    path = results / "actgen" / profile / "table.csv"
+    folder = results / "actgen" / profile
     lines = [f"### actgen (`ablations/actgen.yaml`) — `make table-actgen PROFILE={profile}`", ""]
-    rows = list(csv.DictReader(path.open())) if path.is_file() else []
-    if not rows:
+    if not (folder / "table.csv").is_file() and not (folder / "claims.csv").is_file():
         return lines + [f"No results: run `make table-actgen PROFILE={profile}`.", ""]
     from dreamer4.experiments.actgen_spec import current, load_actgen_spec, resolve_actgen
     from dreamer4.experiments.results import read_result
@@ -88,7 +85,7 @@ def _actgen_lines(profile: str, results: Path) -> list[str]:
     stale = {}
     records = []
     for rid, row in resolved.items():
-        rec = read_result(results / "actgen" / profile / f"{rid}.json")
+        rec = read_result(folder / f"{rid}.json")
         why = current(rec, row, spec, spec.protocol_at(profile))
         if why:
             stale[rid] = why
@@ -98,17 +95,38 @@ def _actgen_lines(profile: str, results: Path) -> list[str]:
         lines += [f"Not current ({'; '.join(sorted(set(stale.values())))[:200]}): run "
                   f"`make table-actgen PROFILE={profile}`; the last table is not scored.", ""]
         return lines
-    lines += [f"One model per row (one seed); code · CPU · precision: {_provenance(records)}.", "",
-              "| claim | verdict | evidence |", "|:---|:---|:---|"]
-    for panel in sorted({r["panel"] for r in rows}):
-        r = next(x for x in rows if x["panel"] == panel)
-        for metric in ("psnr", "ssim"):
-            gap, se = float(r[f"{metric}_gap"]), float(r[f"{metric}_gap_se"])
-            lo, hi = gap - Z95 * se, gap + Z95 * se
-            verdict = C.REPRODUCED if lo > 0 else C.CONTRADICTED if hi < 0 else C.INCONCLUSIVE
-            lines.append(f"| {panel}: action labels improve {metric.upper()} (all vs none) | **{verdict}** | "
-                         f"gap {gap:+.4f} [{lo:+.4f}, {hi:+.4f}] (95%, paired bootstrap over {r['windows']} windows) |")
-    return lines + [""]
+    # The verdicts and intervals are the table's own (claims.csv, `actgen_report.evaluate_claims`): read,
+    # never recomputed here. A claims file from another spec version or claim set is not scored.
+    path = folder / "claims.csv"
+    claims = list(csv.DictReader(path.open())) if path.is_file() else []
+    want = [c.id for c in spec.claims]
+    if [c["id"] for c in claims] != want or any(c["spec_version"] != str(spec.spec.version) for c in claims):
+        return lines + [f"Claims not rendered for the current results (`{path.name}` missing or from another "
+                        f"spec version): run `dreamer4 actgen table --profile {profile}`.", ""]
+    windows = {c["panel"]: c["windows"] for c in claims if c["windows"]}
+    lines += [f"One model per row (one training seed: the intervals cover evaluation noise only); N = windows per "
+              f"panel: {', '.join(f'{p} {n}' for p, n in windows.items()) or '—'}; code · CPU · precision: "
+              f"{_provenance(records)}.", "",
+              "| claim | verdict | evidence (value [interval], N windows) |", "|:---|:---|:---|"]
+    for c in claims:
+        rel = c["expect"] == "rel_above"
+
+        def fmt(x: str) -> str:
+            return f"{100 * float(x):.0f}%" if rel else f"{float(x):+.4g}{' dB' if c['metric'] == 'psnr' else ''}"
+
+        expect = f"expect > {fmt(c['threshold']).lstrip('+')}"
+        if c["verdict"] == C.NOT_EVALUATED:
+            verdict, evidence = f"not evaluated ({c['reason']})", expect
+        else:
+            verdict = c["verdict"]
+            evidence = (f"{'rel.' if rel else 'gain'} {c['metric']} {c['row']} = {fmt(c['value'])} "
+                        f"[{fmt(c['low'])}, {fmt(c['high'])}] ({100 * float(c['level']):g}%, paired bootstrap over "
+                        f"{c['windows']} windows; {expect})")
+        paper = f" · paper {fmt(c['paper'])}" if c["paper"] else ""
+        lines.append(f"| {c['panel']}: {c['name']} | **{verdict}** | {evidence}{paper} |")
+    counts = {v: sum(c["verdict"] == v for c in claims) for v in C.VERDICTS}
+    summary = ", ".join(f"{n} {v}" for v, n in counts.items())
+    return lines + ["", f"Summary: {summary} (of {len(claims)}).", ""]
 
 
 def _diamond_lines(profile: str, results: Path) -> list[str]:
