@@ -20,9 +20,9 @@ Pipeline, per invocation (every stage resumable, every row skipped while its res
 Normalisation (table time, from the result files only): rel = (m − m0)/(m100 − m0) with m0, m100 the
 zero and full rows on the same windows. All models are evaluated on the same windows with the same
 noise, so a paired bootstrap over windows (`actgen_report.relative_scores`) estimates the evaluation noise of the
-gap m100 − m0; a gap below `protocol.sigma` of its bootstrap standard errors is reported as "not
-resolved at this scale" instead of a percentage. Training-seed noise is not estimated (one model
-per row).
+gap m100 − m0 and of each row's relative score; the spec's claims are decided from those 95%
+intervals (reproduced / contradicted / inconclusive, docs/actgen.md "Verdicts"), and rel is shown only
+where the gap itself is reproduced. Training-seed noise is not estimated (one model per row).
 
 Result files: `results/actgen/<profile>/<row>.json` (`dreamer4.experiments.cascade.make_record`:
 metrics, run_record provenance, spec version, row diff; plus the measured `protocol`), written
