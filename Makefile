@@ -100,9 +100,14 @@ table-actgen: install
 	$(PY) -m dreamer4 actgen run --profile $(PROFILE) $(ARGS)
 	$(PY) -m dreamer4 actgen table --profile $(PROFILE) $(ARGS)
 
-# The offline diamond challenge (tab:rl_success, tab:rl_timing).
+# The offline diamond challenge (tab:rl_success, tab:rl_timing, Crafter scores, calibration; fig:rl, fig:rlabl)
+# at every training seed of ablations/diamond.yaml; resumable, finished (row, seed) pairs are skipped.
+# RESULTS=DIR writes into DIR; SEEDS="0" runs a subset of the spec's seeds (seeds may span sittings).
 table-diamond: install
-	$(PY) -m dreamer4 diamond eval --profile $(PROFILE) $(ARGS)
+	$(PY) -m dreamer4 diamond eval --profile $(PROFILE) --out $(RESULTS)/diamond/$(PROFILE) \
+		$(if $(SEEDS),--seeds $(SEEDS)) $(ARGS)
+	$(PY) -m paper_figs.fig_rl --profile $(PROFILE) --results $(RESULTS) --out $(RESULTS)/figures
+	$(PY) -m paper_figs.fig_rlabl --profile $(PROFILE) --results $(RESULTS) --out $(RESULTS)/figures
 
 # Paper figures and tab:inference from result files only → results/figures/$(PROFILE)/ (docs/figures.md).
 # Every figure is attempted; one whose results are missing says which target makes them, and the

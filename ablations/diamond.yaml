@@ -1,23 +1,44 @@
 # Offline diamond challenge (paper §4.1; appendix tab:rl_success, tab:rl_timing; fig:rl, fig:rlabl).
 #
 # Declarative: rows name the agents and how each is trained; `dreamer4/experiments/diamond.py`
-# trains what is missing (dataset, tokenizer, world model, Phase 2 / Phase 3 runs), plays every
-# row on the same unseen worlds from pixels only, and writes results/diamond/<profile>/.
+# trains what is missing (dataset, tokenizer, world model, Phase 2 / Phase 3 runs at every training
+# seed), plays every row on the same unseen worlds from pixels only, and writes
+# results/diamond/<profile>/ (one file per row and seed, the row over its seeds, tables, claims).
 # Overrides are dotted config keys applied on top of --profile: `base` for every row, then
-# `profiles.<profile>`, then the `from` row's overrides, then the row's own, then the command line's
-# (rows are not cumulative).
-# Row ids name the result files (results/diamond/<profile>/<id>.json) and the claims' rows.
+# `profiles.<profile>`, then the `from` row's overrides, then the row's own, then
+# `training.<profile>.<phase>` (learned rows), then the command line's (rows are not cumulative).
+# Row ids name the result files (results/diamond/<profile>/<id>/seed<S>.json, <id>.json) and the claims' rows.
 # Bump `version` whenever the protocol changes (result files record it).
-version: 1
+# v2 (issue 20): the paper's data mixture for the reward head, the continuation head, training seeds,
+#   calibration and Crafter-score reports, verdicts from intervals over seeds. The evaluation protocol
+#   (episodes, steps, prompt ladder, world seeds) is v1's.
+version: 2
 experiment: diamond
 description: >-
   Offline diamond challenge on Crafter: behavioural cloning from scratch and on the world model, with
   and without task input, and imagination training (Dreamer 4), from pixels on unseen worlds.
-base: {}
+# Every row. reward_items all: paper §4.1 "Data mixture" — the 50/50 mixture serves behaviour cloning,
+# reward modelling and RL; only BC (relevant half) and the dynamics loss (uniform half) are restricted.
+# continuation: the continuation head for c_t of eq:val (a departure, docs/departures.md
+# `continuation_head`), with the weaker-player episodes that give it deaths to learn from (the
+# contractor's data has 16 deaths in 57 train episodes at small). The config defaults keep the old
+# values only because every experiment's config hash covers them.
+base: {agent.reward_items: all, agent.continuation: true, agent.extra_source: random}
 # Per-profile additions to `base` (evaluation settings; the trained agents do not read them).
 # small: the profile's 16 episodes are its quick default; the committed tables use 64.
 profiles:
   small: {diamond.episodes: 64}
+# Training budgets per profile and phase (steps, fixed before the run: results depend on config, seed
+# and code only). small: one seed of every row ≈ 90 min on one core (docs/agent.md "Time").
+# smoke: a few short weaker-player episodes (random play dies after ~170 steps).
+training:
+  smoke:
+    agent: {agent.extra_episodes: 4, agent.extra_length: 400}
+  small:
+    agent: {train.steps: 800}
+    imagine: {train.steps: 300}
+# Training seeds of every learned row (seed = loader.seed = S); reference rows are played once.
+seeds: [0, 1, 2]
 rows:
   - id: random
     name: Random
@@ -27,14 +48,16 @@ rows:
     kind: contractor        # the scripted demonstrator that recorded the dataset (plans over world state)
   - id: bc_notask
     name: BC (notask)
-    kind: agent             # Phase 2 only; BC from scratch trains on the relevant sequences only
+    kind: agent             # Phase 2 only; BC from scratch trains on the relevant sequences only, and
+                            # has no continuation head (it never imagines)
     paper: BC (notask)
-    overrides: {agent.world_model: false, agent.task_input: none, agent.relevant_frac: 1.0}
+    overrides: {agent.world_model: false, agent.task_input: none, agent.relevant_frac: 1.0, agent.continuation: false,
+                agent.extra_source: none}
   - id: bc
     name: BC
     kind: agent
     paper: BC
-    overrides: {agent.world_model: false, agent.relevant_frac: 1.0}
+    overrides: {agent.world_model: false, agent.relevant_frac: 1.0, agent.continuation: false, agent.extra_source: none}
   - id: wm_bc_notask
     name: WM+BC (notask)
     kind: agent             # the pretrained world model finetuned with BC + reward + dynamics losses
@@ -49,31 +72,88 @@ rows:
     kind: imagine           # Phase 3 (imagination RL) from the `from` row's Phase 2 checkpoint
     paper: Dreamer 4
     from: wm_bc
-# Claims of §4.1 checked on our numbers. `success`: mean over episodes of the fraction of the listed
-# milestones reached; `speed`: mean steps-to-milestone on the listed milestones both rows reach in at
-# least diamond.min_success of their episodes. Verdict from z = difference / standard error:
-# z > 2 reproduced, z < -2 contradicted, else inconclusive.
+  # A/B rows of our choices (not paper columns): c_t ≡ 1 in imagination (the Phase 2 run is wm_bc's,
+  # its continuation head unused), and the reward head on the relevant half only.
+  - id: dreamer4_nocont
+    name: Dreamer 4 (c_t = 1)
+    kind: imagine
+    from: wm_bc
+    overrides: {agent.continuation: false, agent.extra_source: none}
+  - id: wm_bc_relevant
+    name: WM+BC (reward relevant)
+    kind: agent
+    overrides: {agent.reward_items: relevant}
+  - id: dreamer4_relevant
+    name: Dreamer 4 (reward relevant)
+    kind: imagine
+    from: wm_bc_relevant
+# Claims of §4.1 checked on our numbers, decided by dreamer4/report/claims.py from per-seed values: the
+# ratio better / worse with its 95% interval over the training seeds (paired t on logs when the rows
+# correlate, else Welch); `expect` and `tolerance` are the rule, fixed before the run. Per-seed values:
+# success — mean over episodes of the fraction of the listed milestones reached; speed — mean
+# steps-to-milestone over the listed milestones both rows reach (≥ diamond.min_success) at every seed;
+# survival — mean episode length; crafter — the Crafter score over the 22 achievements.
 claims:
-  - name: WM+BC > BC on later milestones
+  - id: wm_bc_later
+    name: WM+BC > BC on later milestones
     kind: success
     better: wm_bc
     worse: bc
     milestones: [cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
-  - name: WM+BC (notask) > BC (notask) on later milestones
+    expect: increase
+    tolerance: 0.0
+  - id: wm_bc_notask_later
+    name: WM+BC (notask) > BC (notask) on later milestones
     kind: success
     better: wm_bc_notask
     worse: bc_notask
     milestones: [cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
-  - name: Dreamer 4 > WM+BC in success
+    expect: increase
+    tolerance: 0.0
+  - id: dreamer4_success
+    name: Dreamer 4 > WM+BC in success
     kind: success
     better: dreamer4
     worse: wm_bc
     milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
-  - name: Dreamer 4 faster than WM+BC
+    expect: increase
+    tolerance: 0.0
+  - id: dreamer4_speed
+    name: Dreamer 4 faster than WM+BC
     kind: speed
     better: dreamer4
     worse: wm_bc
     milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
+    expect: decrease
+    tolerance: 0.0
+  # The issue's goals and our A/Bs (not claims of the paper).
+  - id: crafter_score
+    name: "Goal: Dreamer 4 above BC in Crafter score"
+    kind: crafter
+    better: dreamer4
+    worse: bc
+    expect: increase
+    tolerance: 0.0
+  - id: continuation_survival
+    name: "A/B: the continuation head makes Dreamer 4 survive longer"
+    kind: survival
+    better: dreamer4
+    worse: dreamer4_nocont
+    expect: increase
+    tolerance: 0.0
+  - id: reward_all_success
+    name: "A/B: reward head on all items beats relevant-only (Dreamer 4 success)"
+    kind: success
+    better: dreamer4
+    worse: dreamer4_relevant
+    milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
+    expect: increase
+    tolerance: 0.0
+# Crafter's own scoreboard (reference only; a different protocol: 1M online env steps, success rates over
+# all training episodes): Hafner 2021 (random, DreamerV2, human experts), Hafner et al. 2023 (DreamerV3).
+scoreboard:
+  protocol: Crafter benchmark, 1M online environment steps (agents learn by playing; ours learn offline from a fixed dataset)
+  scores: {Random: 1.6, DreamerV2: 10.0, DreamerV3: 14.5, Human experts: 50.5}
 # The paper's numbers (Minecraft, 1000 episodes of 60 minutes), shown beside ours as references only.
 # Rows keyed by milestone (envs.tasks.MILESTONES) in each table's own order; null = "---".
 paper:

@@ -309,19 +309,20 @@ departures:
     switch: imagine.horizon
 
   - id: reward_items
-    what: The reward head trains on the task-relevant half only, by default.
+    what: The config default trains the reward head on the task-relevant half only; the diamond spec uses the paper's mixture.
     paper: >-
       The 50/50 mixture serves behaviour cloning, reward modelling and RL; only BC is restricted to the
-      relevant half and the dynamics loss to the uniform half (sec:control "Implementation"), which
-      reads as the reward head seeing both halves.
+      relevant half and the dynamics loss to the uniform half (sec:control "Implementation", "Data mixture").
     ours: >-
-      `relevant` is the issue's reading and the default; `all` is the paper's reading (uniform items
-      too, with their random task: mostly zero reward). The small-profile A/B has not been run
-      (docs/agent.md).
+      ablations/diamond.yaml (v2) sets `all` for every agent row — the paper's reading (uniform items too,
+      with their random task: mostly zero reward) — and keeps `relevant` as the A/B rows WM+BC / Dreamer 4
+      (reward relevant). The config default stays `relevant` only because every experiment's config hash
+      covers the field (changing it would outdate the cascade's committed results); the mixture routing
+      is tested (tests/test_agent_heads.py). The small-profile A/B has not been run yet.
     switch: agent.reward_items
     evidence:
       - file: docs/agent.md
-        note: 'smoke sizes, 300 steps: predicted reward per step 0.19 with relevant vs 0.12 with all, actual 0.013'
+        note: 'smoke sizes, 300 steps: predicted reward per step 0.19 with relevant vs 0.12 with all, actual 0.013; small profile (spec v1, relevant): imagined reward 0.41 per step vs ≈ 0.01 recorded'
 
   - id: mtp_indexing
     what: MTP distances are n = 1…L for the policy and n = 0…L−1 for the reward (L terms each).
@@ -339,13 +340,31 @@ departures:
       s_{t+1} (docs/agent.md).
     switch: null
 
-  - id: no_continue_head
-    what: No termination head; imagined states never end (c_t = 1).
-    paper: c_t indicates non-terminal states in the λ-returns (eq:val).
+  - id: continuation_head
+    what: c_t of the λ-returns comes from a learned continuation head, trained on recorded deaths.
+    paper: >-
+      c_t indicates non-terminal states in the λ-returns (eq:val); how it is obtained is not stated
+      (Minecraft episodes rarely end).
     ours: >-
-      Not built: Crafter episodes end at death, and a continue head trained on `done` would make
-      returns aware of dying (docs/agent.md "Not done / open").
-    switch: null
+      A DreamerV3-style Bernoulli head on the agent tokens predicts "the episode continues at frame t"
+      (distance 0), trained in Phase 2 on Crafter's deaths (done with discount 0); in imagination c_t is its
+      probability until the first predicted end (P < ½), where c = 0 and the later states leave the
+      policy and value losses. Off (c_t ≡ 1) by default in the config; on in ablations/diamond.yaml v2,
+      justified by eq:val itself (Crafter episodes do end, at death); the A/B row Dreamer 4 (c_t = 1) tests
+      whether it helps. Calibration of its termination rate is reported with every run (docs/agent.md).
+    switch: [agent.continuation, agent.continuation_scale]
+
+  - id: weaker_player_episodes
+    what: The continuation head also learns from a labelled extra source of weaker players' episodes.
+    paper: The offline agents learn from the VPT contractor dataset only (sec:control "Offline setting").
+    ours: >-
+      Deaths are scarce in the contractor's data (small: 16 of 57 train episodes, 1 of 7 holdout), so
+      `agent.extra_source: random` records uniform-random play (it dies after ~170 steps) into its own
+      dataset folder on unseen-by-evaluation world seeds and appends `agent.extra_items` of its windows to
+      every Phase 2 batch; only the continuation loss sees them (not BC, reward or dynamics; tested). Still
+      offline: no evaluation-world interaction. Termination counts with Clopper–Pearson intervals are
+      reported per source (docs/agent.md).
+    switch: [agent.extra_source, agent.extra_episodes, agent.extra_length, agent.extra_items]
 
   - id: diamond_protocol
     what: The diamond evaluation plays fewer, shorter episodes, timed in env steps.

@@ -140,7 +140,7 @@ def _cmd_train_imagine(args):
 def _cmd_diamond_eval(args):
     from dreamer4.experiments.diamond import run
 
-    report = run(args.profile, args.spec, args.overrides, args.rows, args.out, files=args.config)
+    report = run(args.profile, args.spec, args.overrides, args.rows, args.out, files=args.config, seeds=args.seeds)
     for claim in report["claims"]:
         print(f"{claim['verdict']:>14}: {claim['name']} ({claim['detail']})")
     print(f"→ {report['out']}")
@@ -296,6 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(d)
     d.add_argument("--spec", default="ablations/diamond.yaml")
     d.add_argument("--rows", nargs="*", default=None, metavar="ID")
+    d.add_argument("--seeds", nargs="*", type=int, default=None, metavar="S",
+                   help="only these of the spec's training seeds (default: all; seeds may span sittings)")
     d.add_argument("--out", default=None)
     d.set_defaults(func=_cmd_diamond_eval)
 

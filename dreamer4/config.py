@@ -233,6 +233,9 @@ class SamplingConfig:
     # the posterior mean E[z_t | context, action] (the flow term's target) — the MSE-optimal
     # continuation, which PSNR rewards and copy-last-frame is judged against (docs/dynamics.md).
     mean: bool = False
+    # Stream on the fast path (`DynamicsStream` / `DecodeStream`: ring-buffer KV cache, fused passes,
+    # torch.compile at batch 1); false = the eager reference path. Same frames up to float rounding.
+    fast: bool = True
     eval_rollouts: int = 2  # holdout rollouts per evaluation during dynamics training
     eval_context: int = 4  # holdout context frames given to each rollout (≤ transformer context)
     eval_frames: int = 8  # frames generated per rollout
@@ -306,12 +309,27 @@ class AgentConfig:
     bins: int = 255  # symexp twohot bins of the reward and value heads
     bin_range: float = 20.0  # bins span [−bin_range, bin_range] in symlog space
     relevant_frac: float = 0.5  # share of batch items drawn to contain a task event (paper: 50%)
-    # Items the reward loss covers: "relevant" (the brief: BC and reward only on the relevant half)
-    # or "all" (uniform items too, with their random task: mostly zero reward).
+    # Items the reward loss covers: "all" (paper §4.1 "Data mixture": the 50/50 mixture serves reward
+    # modelling; only BC and the dynamics loss are restricted) or "relevant" (the A/B: relevant half only).
+    # The default stays "relevant" because every experiment's config hash covers this field (changing
+    # it would outdate the cascade's results); ablations/diamond.yaml sets "all" for the agent rows.
     reward_items: Literal["relevant", "all"] = "relevant"
+    # Continuation head (a departure: the paper does not say how c_t of eq:val is obtained): a Bernoulli
+    # "episode continues" head on the agent tokens, trained on the recorded terminations (death:
+    # discount 0), giving c_t in the λ-returns and stopping returns after a predicted end. False: c_t ≡ 1.
+    continuation: bool = False
+    # Labelled extra source of episodes for the continuation head only (deaths are scarce in the
+    # contractor's data): "random" = uniform-random play recorded into `<data_dir>-extra-random`
+    # (world seeds collect.seed + 100000 + i), `extra_items` of its windows appended to every Phase 2
+    # batch; BC, reward and dynamics losses never see them. "none": the contractor's data only.
+    extra_source: Literal["none", "random"] = "none"
+    extra_episodes: int = 64  # episodes of the extra source (collected when missing)
+    extra_length: int = 1000  # their step limit (random play dies after ~170 steps in Crafter)
+    extra_items: int = 2  # extra-source windows appended to each Phase 2 batch
     bc_scale: float = 1.0
     reward_scale: float = 1.0
     dynamics_scale: float = 1.0  # video-prediction loss on the uniform half (world_model only)
+    continuation_scale: float = 1.0
     gamma: float = 0.997  # discount γ (eq:val)
     lam: float = 0.95  # λ of the λ-returns; the paper does not state it: DreamerV3's 0.95
     pmpo_alpha: float = 0.5  # α: weight of the positive-advantage set (eq:pol)
@@ -330,9 +348,15 @@ class AgentConfig:
                 raise ConfigError(f"agent.{key}={getattr(self, key)} must lie in [0, 1]")
         if not 0.0 < self.gamma <= 1.0:
             raise ConfigError(f"agent.gamma={self.gamma} must lie in (0, 1]")
-        for key in ("bc_scale", "reward_scale", "dynamics_scale", "pmpo_beta"):
+        for key in ("bc_scale", "reward_scale", "dynamics_scale", "continuation_scale", "pmpo_beta"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"agent.{key}={getattr(self, key)} must be ≥ 0")
+        for key in ("extra_episodes", "extra_items", "extra_length"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"agent.{key}={getattr(self, key)} must be ≥ 1")
+        if self.extra_source != "none" and not self.continuation:
+            raise ConfigError(f"agent.extra_source={self.extra_source!r} feeds only the continuation head; "
+                              f"set agent.continuation=true or agent.extra_source=none")
 
 
 @dataclass
@@ -367,8 +391,18 @@ class DiamondConfig:
     envs: int = 64  # episodes played in lockstep with one batched policy call per step
     sample: bool = True  # sample actions from the policy; False = its most likely action
     min_success: float = 0.005  # timings of milestones below this success rate are omitted (paper)
+    # World model the agent rows start from: "runs" = `<runs_dir>/dynamics` (trained when missing),
+    # "golden" = the shipped bundle `checkpoints/<profile>/` (`dreamer4.world_model`), else a bundle folder.
+    world_model: str = "runs"
+    # Holdout windows (context + horizon frames each) of the calibration report (reward per step and
+    # termination rate, predicted vs recorded, teacher-forced and imagined).
+    calibration_windows: int = 64
 
     def __post_init__(self):
+        if not self.world_model:
+            raise ConfigError("diamond.world_model must be 'runs', 'golden' or a bundle folder")
+        if self.calibration_windows < 1:
+            raise ConfigError(f"diamond.calibration_windows={self.calibration_windows} must be ≥ 1")
         for key in ("episodes", "steps", "envs"):
             if getattr(self, key) < 1:
                 raise ConfigError(f"diamond.{key}={getattr(self, key)} must be ≥ 1")
@@ -658,7 +692,11 @@ EXECUTION_ONLY = {TrainConfig: ("parallel",), Config: ("data_dir", "runs_dir")}
 # Fields added after results were stored, hashed only when set away from their default (which
 # reproduces the earlier behaviour exactly), so adding them left those results current.
 ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed", "context_skip": False},
-               SamplingConfig: {"mean": False}}
+               SamplingConfig: {"mean": False, "fast": True},
+               AgentConfig: {"continuation": False, "extra_source": "none", "extra_episodes": 64, "extra_items": 2,
+                             "extra_length": 1000,
+                             "continuation_scale": 1.0},
+               DiamondConfig: {"world_model": "runs", "calibration_windows": 64}}
 
 
 def canonical(d: dict, cls: type | None = None) -> dict:

@@ -5,8 +5,10 @@ Input: `results/diamond/<profile>/` (the per-row JSON and `success.csv` of `make
 `<out>/<profile>/fig_rl.{png,pdf}`.
 
 Drawn: for each milestone with a Crafter counterpart (planks, stick and iron ingot have none), one
-bar per learned agent (success = reached at least once in the episode, with its 95% Wilson
-interval), and the two reference rows as horizontal marks across the group: the scripted
+bar per learned agent of the paper's columns (success = reached at least once in the episode; the
+mean over training seeds with its 95% t-interval over the seeds, or the 95% Wilson interval of a
+single evaluation; our A/B rows are in fig:rlabl), and the two reference rows as horizontal marks
+across the group: the scripted
 contractor that recorded the dataset (an upper reference: it plans over the world state) and
 uniform random actions. Ours only: the paper's Minecraft numbers are not on this scale (they are
 in the diamond notebook's tables).
@@ -31,7 +33,7 @@ def load(results: str | Path = "results", profile: str = "small", rows: tuple[st
     from dreamer4.envs.tasks import MILESTONES
     from dreamer4.experiments.diamond_spec import load_spec
 
-    spec_rows = [r for r in load_spec().rows if rows is None or r.id in rows]
+    spec_rows = [r for r in load_spec().rows if (r.paper or r.id in REFERENCES) and (rows is None or r.id in rows)]
     spec, records = common.diamond_records(profile, results, need=[r.id for r in spec_rows])
     first = records[spec_rows[0].id]
     return {"profile": profile, "rows": spec_rows, "records": records,
@@ -42,6 +44,14 @@ def protocol_note(data: dict) -> str:
     p = data["protocol"]
     return (f"Crafter ({p['domain']}), {p['episodes']} episodes of ≤ {p['steps']} env steps on unseen worlds, "
             f"profile {data['profile']}")
+
+
+def interval_note(data: dict) -> str:
+    """What the error bars are: a t-interval over training seeds, or Wilson over one evaluation's episodes."""
+    seeds = sorted({len(data["records"][r.id].get("seeds", [0])) for r in data["rows"] if r.id not in REFERENCES})
+    if seeds and min(seeds) > 1:
+        return f"95% t-intervals over {'/'.join(map(str, seeds))} training seeds"
+    return "95% intervals (t over seeds where a row has several, else Wilson over episodes)"
 
 
 def plot(data: dict):
@@ -82,8 +92,8 @@ def plot(data: dict):
     ax.legend(bars + handles, names + [h.get_label() for h in handles], loc="lower center",
               bbox_to_anchor=(0.5, 1.0), ncol=min(len(names) + len(handles), 7), handlelength=1.2)
     fig.tight_layout()
-    fig.text(0.99, 0.0, protocol_note(data) + "; error bars: 95% Wilson intervals", ha="right", va="top", fontsize=6,
-             color="0.35")
+    fig.text(0.99, 0.0, protocol_note(data) + "; error bars: " + interval_note(data), ha="right", va="top",
+             fontsize=6, color="0.35")
     return fig
 
 

@@ -284,3 +284,157 @@ def test_pixel_policy_is_deterministic_per_seed():
         outs.append(np.stack([policy.act(frames[t], np.array([0, 1, 2])) for t in range(5)]))
     assert np.array_equal(outs[0], outs[1]) and outs[0].shape == (5, 3)
     assert outs[0].min() >= 0 and outs[0].max() < 17
+
+
+# --------------------------------------------------------------------------- continuation, mixture routing
+
+
+def test_trained_continuation_head_predicts_the_terminal_frame_itself():
+    """Features that say only 'this is step t': the head can fit any function of t, so after training
+    it predicts termination exactly where the targets put it — at the terminal frame (distance 0),
+    not the frame before or after it."""
+    cfg = smoke_cfg("agent.continuation=true", "agent.head_hidden=64")
+    torch.manual_seed(0)
+    model = AgentModel.from_config(cfg)
+    T, F = 9, model.heads.policy.trunk[0].weight.shape[0]
+    h = torch.zeros(2, T, F)
+    h[:, torch.arange(T), torch.arange(T)] = 3.0
+    terminal = torch.zeros(2, T, dtype=torch.bool)
+    terminal[0, 5] = True  # item 0 dies on entering frame 5 (its last frame would be 5; the rest is padding)
+    terminal[1, 5] = True
+    batch = {"relevant": torch.tensor([True, False]), "action": torch.zeros(2, T, dtype=torch.long),
+             "action_mask": torch.ones(2, T, dtype=torch.bool), "task_reward": torch.zeros(2, T),
+             "single_image": torch.tensor([False, False]), "terminal": terminal}
+    opt = torch.optim.Adam(model.heads.continuation.parameters(), lr=5e-2)
+    for _ in range(150):
+        terms, metrics = agent_terms(model, h, batch, cfg)
+        opt.zero_grad()
+        terms["continuation"].backward()
+        opt.step()
+    assert float(metrics["terminal_frames"]) == 2
+    with torch.no_grad():
+        p_end = 1 - model.heads.continue_prob(h[0])
+    assert float(p_end[5]) > 0.9
+    assert all(float(p_end[t]) < 0.1 for t in range(T) if t != 5), p_end
+
+
+def test_continuation_head_is_off_by_default_and_starts_near_always_continue():
+    assert AgentModel.from_config(smoke_cfg()).heads.continuation is None
+    model = AgentModel.from_config(smoke_cfg("agent.continuation=true"))
+    h = torch.randn(3, model.heads.policy.trunk[0].weight.shape[0])
+    torch.testing.assert_close(model.heads.continue_prob(h), torch.full((3,), float(torch.sigmoid(torch.tensor(5.0)))))
+    assert torch.equal(AgentModel.from_config(smoke_cfg()).heads.continue_prob(h), torch.ones(3))
+
+
+def _routing_batch(cfg, seed=0):
+    """Five items: relevant, uniform, uniform single image, and two of the extra source."""
+    g = torch.Generator().manual_seed(seed)
+    B, T = 5, 4
+    return {"z": torch.rand(B, T, cfg.tokenizer.num_latents, cfg.tokenizer.bottleneck_dim, generator=g) * 2 - 1,
+            "action": torch.randint(0, 17, (B, T), generator=g), "action_mask": torch.ones(B, T, dtype=torch.bool),
+            "task": torch.tensor([0, 1, 2, 3, 4]), "task_reward": (torch.rand(B, T, generator=g) < 0.3).float(),
+            "terminal": torch.rand(B, T, generator=g) < 0.2,
+            "relevant": torch.tensor([True, False, False, False, False]),
+            "single_image": torch.tensor([False, False, True, False, False]),
+            "extra": torch.tensor([False, False, False, True, True])}
+
+
+@pytest.mark.parametrize("reward_items", ["all", "relevant"])
+def test_mixture_routing_which_items_each_loss_sees(reward_items):
+    """Paper §4.1 "Data mixture": BC on the relevant half, dynamics on the uniform half, reward on the
+    mixture (`all`; `relevant` the A/B); the extra source feeds only the continuation head. Checked
+    twice: the item masks, and that changing an item's targets moves exactly the terms that see it."""
+    from dreamer4.train.agent import loss_items
+
+    cfg = smoke_cfg("agent.continuation=true", "agent.extra_source=random", f"agent.reward_items={reward_items}")
+    batch = _routing_batch(cfg)
+    items = {k: v.tolist() for k, v in loss_items(batch, cfg).items()}
+    assert items["bc"] == [True, False, False, False, False]
+    assert items["dynamics"] == [False, True, True, False, False]
+    assert items["reward"] == ([True, True, False, False, False] if reward_items == "all" else [True, False, False, False, False])
+    assert items["continuation"] == [True, True, False, True, True]
+
+    model = model_for(cfg)
+    dev = torch.device("cpu")
+
+    def terms(b):
+        with torch.no_grad():
+            return {k: float(v) for k, v in agent_forward(model, b, cfg, dev, torch.Generator().manual_seed(3))[0].items()}
+
+    base = terms(batch)
+    assert set(base) == {"dynamics", "bc", "reward", "continuation"}
+    for i in range(5):
+        moved = {}
+        b = dict(batch, action=batch["action"].clone(), task_reward=batch["task_reward"].clone(),
+                 terminal=batch["terminal"].clone(), z=batch["z"].clone())
+        b["action"][i] = (b["action"][i] + 1) % 17
+        b["task_reward"][i] = 1 - b["task_reward"][i]
+        b["terminal"][i] = ~b["terminal"][i]
+        b["z"][i] = -b["z"][i]  # changes the dynamics targets, and h of item i only (items are independent)
+        got = terms(b)
+        for k in ("bc", "reward", "continuation", "dynamics"):
+            moved[k] = abs(got[k] - base[k]) > 1e-6
+        assert moved == {k: items[k][i] for k in moved}, (i, moved)
+
+
+def test_calibration_reports_the_raw_head_outputs():
+    """Heads with known outputs (reward head at its zero init, a constant continuation probability):
+    the report gives exactly those, teacher-forced and along imagined rollouts, against the recorded
+    counts of the same windows (frames after the context for the imagined reading)."""
+    from dreamer4.agent.calibration import calibrate
+
+    cfg = smoke_cfg("agent.continuation=true")
+    torch.manual_seed(0)
+    model = AgentModel.from_config(cfg).eval()
+    with torch.no_grad():
+        model.heads.continuation.out.bias.fill_(2.0)  # weight is zero-initialised: p = σ(2) everywhere
+    N, Tc, H = 3, cfg.imagine.context, cfg.imagine.horizon
+    T = Tc + H
+    z, _, _, a, m = batch_inputs(cfg, B=N, T=T)
+    reward = torch.zeros(N, T)
+    reward[0, 1], reward[1, Tc + 1] = 1.0, 1.0
+    terminal = torch.zeros(N, T, dtype=torch.bool)
+    terminal[2, T - 1] = True
+    batch = {"z": z, "action": a, "action_mask": m, "task": torch.tensor([0, 1, 2]), "task_reward": reward,
+             "terminal": terminal}
+    out = calibrate(model, cfg, batch, seed=0, imagine=True)
+    end = 1 - float(torch.sigmoid(torch.tensor(2.0)))
+    tf, im = out["teacher_forced"], out["imagined"]
+    assert tf["reward"]["predicted"] == pytest.approx(0.0, abs=1e-6) and tf["termination"]["predicted"] == pytest.approx(end, abs=1e-6)
+    assert (tf["reward"]["events"], tf["reward"]["steps"], tf["termination"]["events"]) == (2, N * T, 1)
+    assert (im["reward"]["events"], im["reward"]["steps"], im["termination"]["events"]) == (1, N * H, 1)
+    assert im["termination"]["predicted"] == pytest.approx(end, abs=1e-6)
+    assert tf["termination"]["ratio"] == pytest.approx(end / (1 / (N * T)))
+    none = calibrate(AgentModel.from_config(smoke_cfg()).eval(), smoke_cfg(), batch, imagine=False)
+    assert none["teacher_forced"]["termination"]["predicted"] == 0.0 and "imagined" not in none
+
+
+def test_imagination_stops_returns_at_a_predicted_end():
+    """A continuation head that predicts an end at the first imagined frame: the return of s_0 is the
+    reward of entering s_1 alone (no bootstrap), and only s_0 enters the policy and value losses."""
+    import copy
+
+    from dreamer4.agent import losses as L
+
+    cfg = smoke_cfg("agent.continuation=true")
+    model = model_for(cfg)
+    freeze_for_imagination(model)
+    prior = copy.deepcopy(model.heads.policy).requires_grad_(False)
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(4, 4, model.heads.policy.trunk[0].weight.shape[0], generator=g)
+    actions = torch.randint(0, 17, (4, 3), generator=g)
+    with torch.no_grad():
+        model.heads.continuation.out.weight.zero_()
+        model.heads.continuation.out.bias.fill_(-5.0)  # P(continue) ≈ 0.007 everywhere: s_1 is an end
+    loss = imagination_loss(model, prior, feats, actions, cfg.agent)
+    reward = model.heads.reward_now(feats)
+    assert float(loss.metrics["ended"]) == 1.0
+    torch.testing.assert_close(loss.metrics["return"], reward[:, 1].mean())  # R_0 = r_1, masked mean over s_0
+    # the same loss from s_0 alone: the states after the end contribute nothing
+    alone = imagination_loss(model, prior, feats[:, :2], actions[:, :1], cfg.agent)
+    for k in ("policy", "value"):
+        torch.testing.assert_close(loss.terms[k], alone.terms[k])
+    with torch.no_grad():  # and without the head, c_t ≡ 1: the returns look past s_1
+        model.heads.continuation = None
+    assert not torch.allclose(imagination_loss(model, prior, feats, actions, cfg.agent).metrics["return"],
+                              reward[:, 1].mean())

@@ -142,3 +142,35 @@ def test_value_loss_targets_are_detached():
 def test_twohot_bins_need_two(bad):
     with pytest.raises(ValueError):
         L.twohot_bins(bad, 1.0)
+
+
+def test_predicted_ends_and_returns_with_continuation_by_hand():
+    """c_t from a continuation head: its probability until the first predicted end (p < ½), 0 there;
+    the λ-returns then stop at the end, and only the states before it act."""
+    g, lam = 0.9, 0.5
+    p = torch.tensor([[0.2, 0.9, 0.8, 0.3, 0.95],   # s_0 is real (its p is ignored); end at t = 3
+                      [1.0, 1.0, 1.0, 1.0, 1.0]])   # never ends
+    c, acts = L.predicted_ends(p)
+    torch.testing.assert_close(c, torch.tensor([[0.2, 0.9, 0.8, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0, 1.0]]))
+    assert acts.tolist() == [[True, True, True, False], [True, True, True, True]]
+    r = torch.tensor([[0.0, 1.0, 0.0, 5.0, 7.0], [0.0, 1.0, 0.0, 5.0, 7.0]])
+    v = torch.tensor([[2.0, 3.0, 4.0, 6.0, 8.0], [2.0, 3.0, 4.0, 6.0, 8.0]])
+    R = L.lambda_returns(r, v, c, g, lam)
+    # row 0 by hand: s_3 is the predicted end (c_3 = 0): nothing after entering it counts
+    R3 = 7.0 + g * 0.0 * ((1 - lam) * 8.0 + lam * 8.0)  # computed, but s_3 does not act
+    R2 = 5.0 + g * 0.0 * ((1 - lam) * 6.0 + lam * R3)  # = 5: the reward of entering s_3, no bootstrap
+    R1 = 0.0 + g * 0.8 * ((1 - lam) * 4.0 + lam * R2)
+    R0 = 1.0 + g * 0.9 * ((1 - lam) * 3.0 + lam * R1)
+    torch.testing.assert_close(R[0], torch.tensor([R0, R1, R2, R3]))
+    assert float(R[0, 2]) == 5.0
+    # row 1: c ≡ 1, the plain returns
+    torch.testing.assert_close(R[1], L.lambda_returns(r[1:], v[1:], torch.ones(1, 5), g, lam)[0])
+
+
+def test_continuation_nll_is_bce_on_continues():
+    logits = torch.tensor([[2.0, -1.0, 0.5]])
+    terminal = torch.tensor([[False, True, False]])
+    mask = torch.tensor([[True, True, False]])
+    want = (-torch.log(torch.sigmoid(torch.tensor(2.0))) - torch.log(1 - torch.sigmoid(torch.tensor(-1.0)))) / 2
+    torch.testing.assert_close(L.continuation_nll(logits, terminal, mask), want)
+    assert float(L.continuation_nll(logits, terminal, torch.zeros_like(mask))) == 0.0

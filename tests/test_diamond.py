@@ -29,9 +29,10 @@ def one_thread():
 
 def test_spec_rows_and_paper_numbers_match_the_tex():
     spec = S.load_spec()
-    assert [r.name for r in spec.rows] == ["Random", "Contractor", "BC (notask)", "BC", "WM+BC (notask)", "WM+BC",
-                                           "Dreamer 4"]
-    assert spec.row("dreamer4").source == "wm_bc"
+    assert [r.name for r in spec.rows][:7] == ["Random", "Contractor", "BC (notask)", "BC", "WM+BC (notask)",
+                                               "WM+BC", "Dreamer 4"]
+    assert spec.row("dreamer4").source == "wm_bc" and len(spec.seeds) >= 3
+    assert {r.paper for r in spec.rows if r.paper} == {"BC (notask)", "BC", "WM+BC (notask)", "WM+BC", "Dreamer 4"}
     if not TEX.is_file():
         pytest.skip("paper source not available")
     tex = TEX.read_text()
@@ -56,7 +57,24 @@ def test_row_configs_compose_base_source_row_cli():
     # `profiles.small` (evaluation settings) reaches every row and the shared base; smoke has none
     small = [S.row_config(spec, r, "small") for r in (None, *spec.rows)]
     assert {c.diamond.episodes for c in small} == {64} and S.row_config(spec, None, "smoke").diamond.episodes == 2
+    # the paper's data mixture for the reward head and the continuation head come from the spec's base
+    c = S.row_config(spec, spec.row("wm_bc"), "small")
+    assert (c.agent.reward_items, c.agent.continuation, c.agent.extra_source) == ("all", True, "random")
+    assert S.row_config(spec, spec.row("wm_bc_relevant"), "small").agent.reward_items == "relevant"
+    nocont = S.row_config(spec, spec.row("dreamer4_nocont"), "small")
+    assert not nocont.agent.continuation and nocont.agent.reward_items == "all"
+    # training budgets by phase reach the learned rows only, never the shared base (the world model's)
+    steps = {r.id: S.row_config(spec, r, "small").train.steps for r in spec.rows}
+    assert steps["wm_bc"] == steps["bc"] != steps["dreamer4"] and S.row_config(spec, None, "small").train.steps == 3000
+    assert S.seeded(c, 2).seed == 2 and S.seeded(c, 2).loader.seed == 2
 
+
+def test_spec_keeps_the_v1_evaluation_protocol():
+    """"Survives longer" must not come from a changed protocol: episodes, steps, world seeds, ladder."""
+    spec = S.load_spec()
+    base = S.row_config(spec, None, "small")
+    assert (base.diamond.episodes, base.diamond.steps, base.diamond.seed, base.diamond.envs) == (64, 500, 1_000_000, 16)
+    assert S.row_config(spec, None, "smoke").diamond.steps == 30
 
 def test_spec_errors_name_the_problem(tmp_path):
     bad = tmp_path / "bad.yaml"
@@ -68,6 +86,16 @@ def test_spec_errors_name_the_problem(tmp_path):
         S.load_spec(bad)
     bad.write_text("version: 1\nprofiles: {smal: {diamond.episodes: 4}}\nrows: []\n")
     with pytest.raises(ConfigError, match="profiles must map profile names"):
+        S.load_spec(bad)
+    bad.write_text("version: 1\nseeds: [0, 0]\nrows: []\n")
+    with pytest.raises(ConfigError, match="seeds"):
+        S.load_spec(bad)
+    bad.write_text("version: 1\ntraining: {small: {phase3: {train.steps: 1}}}\nrows: []\n")
+    with pytest.raises(ConfigError, match="training must map"):
+        S.load_spec(bad)
+    rows = "rows:\n  - {id: a, name: A, kind: random}\n  - {id: b, name: B, kind: random}\n"
+    bad.write_text("version: 1\n" + rows + "claims:\n  - {id: c, name: C, kind: survival, better: a, worse: b}\n")
+    with pytest.raises(ConfigError, match="expect"):  # the verdict rule is part of the claim
         S.load_spec(bad)
 
 
@@ -122,33 +150,96 @@ def test_harness_is_deterministic_and_worlds_are_shared_across_rows():
     assert D.play_chunk(D.RandomActor(), worlds[1:], seeds[1:], 25) == a["r"]["episodes"][1:]
 
 
-def test_summary_and_claims_by_hand():
-    def ep(log, table):
-        m = {name: None for name in S.PAPER_NAMES}
-        m.update(log=log, crafting_table=table)
-        return {"milestones": m, "length": 100, "died": False, "rung": 0}
+def _ep(log, table, length=100, achievements=()):
+    m = {name: None for name in S.PAPER_NAMES}
+    m.update(log=log, crafting_table=table)
+    return {"milestones": m, "length": length, "died": length < 100, "rung": 0,
+            "achievements": {a: 1 for a in achievements}}
 
-    good = [ep(10, 40), ep(20, None), ep(30, 50), ep(12, 60)]
-    bad = [ep(None, None), ep(50, None), ep(None, None), ep(70, None)]
+
+def test_summary_by_hand():
+    good = [_ep(10, 40), _ep(20, None), _ep(30, 50), _ep(12, 60)]
     s = D.summarize(good, 0.005)["milestones"]
     assert s["log"]["success"] == 1.0 and s["log"]["mean_steps"] == 18.0
     assert s["crafting_table"]["success"] == 0.75 and s["crafting_table"]["mean_steps"] == 50.0
     assert s["planks"] == {"mapped": False, "note": "no planks in Crafter"}
     lo, hi = s["crafting_table"]["ci95"]
     assert lo < 0.75 < hi
-    results = {"g": {"episodes_detail": good}, "b": {"episodes_detail": bad}}
-    claim = {"name": "g > b", "kind": "success", "better": "g", "worse": "b", "milestones": ["log", "crafting_table"]}
-    out = R.check_claim(claim, results, 0.005)
-    # per-episode fractions: good [1, .5, 1, 1] → .875; bad [0, .5, 0, .5] → .25
-    assert out["better_value"] == 0.875 and out["worse_value"] == 0.25
-    se = np.hypot(np.std([1, .5, 1, 1], ddof=1) / 2, np.std([0, .5, 0, .5], ddof=1) / 2)
-    assert out["z"] == pytest.approx(0.625 / se) and out["verdict"] == "reproduced"
-    speed = R.check_claim(dict(claim, kind="speed", milestones=["log"]), results, 0.005)
-    assert speed["shared"][0]["better_steps"] == 18.0 and speed["shared"][0]["worse_steps"] == 60.0
-    assert R.check_claim(dict(claim, worse="missing"), results, 0.005)["verdict"] == "not evaluated"
     # a timing below min_success is omitted, as the paper's table does
-    rare = D.summarize([ep(5, None)] + [ep(None, None)] * 300, 0.005)["milestones"]["log"]
+    rare = D.summarize([_ep(5, None)] + [_ep(None, None)] * 300, 0.005)["milestones"]["log"]
     assert rare["mean_steps"] is None and rare["timing_omitted"]
+
+
+def test_crafter_score_by_hand():
+    """exp(mean ln(1 + s_i)) − 1, s_i in percent, over the 22 achievements (Hafner 2021)."""
+    import math
+
+    from dreamer4.envs.crafter import ACHIEVEMENTS
+
+    assert len(ACHIEVEMENTS) == 22
+    assert R.crafter_score([0.0] * 22) == 0.0
+    assert R.crafter_score([100.0] * 22) == pytest.approx(100.0)
+    assert R.crafter_score([100.0] + [0.0] * 21) == pytest.approx(101 ** (1 / 22) - 1)  # ≈ 0.233
+    assert R.crafter_score([50.0, 10.0]) == pytest.approx(math.sqrt(51 * 11) - 1)  # ≈ 22.69
+    # a geometric mean: one rare achievement unlocked counts more than a common one raised as much
+    assert R.crafter_score([10.0, 10.0]) > R.crafter_score([0.0, 20.0])
+    # from episodes: collect_wood in 3 of 4 episodes (75%), place_table in 1 (25%), nothing else
+    eps = [_ep(1, None, achievements=("collect_wood",))] * 2 + \
+          [_ep(1, 2, achievements=("collect_wood", "place_table")), _ep(None, None)]
+    summ = D.summarize(eps, 0.005)
+    assert summ["achievements"]["collect_wood"] == 75.0 and summ["achievements"]["place_table"] == 25.0
+    assert sum(v > 0 for v in summ["achievements"].values()) == 2
+    assert summ["crafter_score"] == pytest.approx(math.exp((math.log(76) + math.log(26)) / 22) - 1)
+
+
+def _seed_record(row, seed, episodes, kind="agent"):
+    return {"row": row, "name": row, "kind": kind, "seed": seed, "protocol": {"episodes": len(episodes)},
+            "episodes_detail": episodes, **D.summarize(episodes, 0.005)}
+
+
+def test_seed_aggregate_and_claims_by_hand():
+    """A row over its seeds: seed means with t-intervals; claims from per-seed values by the rules of
+    dreamer4.report.claims (the ratio better / worse and its interval over the seeds)."""
+    from scipy import stats
+
+    from dreamer4.report import claims as C
+
+    # per-seed success of crafting_table: better 3/4, 2/4, 4/4; worse 1/4, 1/4, 2/4
+    def eps(k, n=4):
+        return [_ep(10, 40 + i) if i < k else _ep(10, None) for i in range(n)]
+
+    better = {s: _seed_record("g", s, eps(k)) for s, k in zip((0, 1, 2), (3, 2, 4))}
+    worse = {s: _seed_record("b", s, eps(k)) for s, k in zip((0, 1, 2), (1, 1, 2))}
+    agg = D.aggregate(better, 0.005)
+    m = agg["milestones"]["crafting_table"]
+    assert m["success"] == pytest.approx(0.75) and m["success_per_seed"] == [0.75, 0.5, 1.0]
+    half = stats.t.ppf(0.975, 2) * np.std([0.75, 0.5, 1.0], ddof=1) / np.sqrt(3)
+    assert m["ci95"] == pytest.approx([max(0.0, 0.75 - half), min(1.0, 0.75 + half)]) and m["ci_method"] == "t over seeds"
+    assert m["episodes"] == 9 and m["mean_steps"] == pytest.approx(np.mean([40, 41, 42, 40, 41, 40, 41, 42, 43]))
+    assert agg["seeds"] == [0, 1, 2] and agg["episode_length"]["per_seed"] == [100.0] * 3
+    single = D.aggregate({0: better[0]}, 0.005)["milestones"]["crafting_table"]
+    assert single["ci_method"] == "Wilson over episodes" and tuple(single["ci95"]) == D.wilson(3, 4)
+
+    claim = {"id": "c", "name": "g > b", "kind": "success", "better": "g", "worse": "b",
+             "milestones": ["log", "crafting_table"], "expect": "increase", "tolerance": 0.0}
+    seeds = {"g": better, "b": worse}
+    out = R.check_claim(claim, seeds, 0.005)
+    # per-seed mean fractions of (log, crafting_table): g (1 + k/4)/2, b likewise
+    g = [(1 + k / 4) / 2 for k in (3, 2, 4)]
+    b = [(1 + k / 4) / 2 for k in (1, 1, 2)]
+    iv = C.ratio_interval(g, b)
+    assert out["per_seed"]["g"] == {"0": g[0], "1": g[1], "2": g[2]}
+    assert out["ratio"] == pytest.approx(iv.ratio) and out["ci95"] == pytest.approx([iv.lo, iv.hi])
+    assert out["verdict"] == C.decide("increase", iv.lo, iv.hi, 0.0)
+    # the reverse claim, and a missing row
+    assert R.check_claim(dict(claim, better="b", worse="g"), seeds, 0.005)["verdict"] != C.REPRODUCED
+    assert R.check_claim(dict(claim, worse="missing"), seeds, 0.005)["verdict"] == C.NOT_EVALUATED
+    # speed: crafting_table is reached by both rows at every seed; mean steps per seed
+    speed = R.check_claim(dict(claim, kind="speed", expect="decrease", milestones=["crafting_table"]), seeds, 0.005)
+    assert speed["shared"] == ["crafting_table"] and speed["per_seed"]["g"]["0"] == pytest.approx(41.0)
+    # survival and Crafter score kinds read episode lengths and achievements
+    surv = R.check_claim(dict(claim, kind="survival", milestones=[]), seeds, 0.005)
+    assert surv["per_seed"]["g"] == {"0": 100.0, "1": 100.0, "2": 100.0}
 
 
 def test_evaluation_worlds_must_be_unseen(tmp_path):
@@ -173,26 +264,68 @@ def test_evaluation_worlds_must_be_unseen(tmp_path):
 
 
 def test_smoke_pipeline_end_to_end(tmp_path):
+    """Dataset + weaker-player source → tokenizer → latents → world model → Phase 2 / 3 at two seeds →
+    evaluation, calibration → tables; a rerun reuses everything; a later sitting adds a seed; a bundled
+    world model (`diamond.world_model=<bundle>`) gets its own agents, recorded in every row."""
     overrides = [f"data_dir={tmp_path}/data", f"runs_dir={tmp_path}/runs", "collect.episodes=3", "collect.length=40",
                  "collect.workers=0", "tokenizer.lpips_weight=0", "train.steps=2", "train.eval_every=2",
-                 "diamond.episodes=2", "diamond.steps=10"]
+                 "diamond.episodes=2", "diamond.steps=10", "agent.extra_episodes=3", "agent.extra_length=300"]
     out = tmp_path / "results"
-    report = D.run("smoke", overrides=overrides, out=out, progress=False)
-    ids = [r.id for r in S.load_spec().rows]
-    assert report["evaluated"] == sorted(ids) and report["rows"] == ids
-    for rid in ids:
+    rows = ["random", "bc", "wm_bc", "dreamer4", "dreamer4_nocont"]
+    report = D.run("smoke", overrides=overrides, rows=rows, out=out, progress=False, seeds=[0, 1])
+    assert report["evaluated"] == sorted(["random@0"] + [f"{r}@{s}" for r in rows[1:] for s in (0, 1)])
+    assert report["rows"] == rows
+    for rid in rows:
         rec = json.loads((out / f"{rid}.json").read_text())
-        assert rec["config_hash"] and "git_commit" in rec["provenance"] and rec["protocol"]["episodes"] == 2
-        assert len(rec["episodes_detail"]) == 2 and set(rec["milestones"]) == set(S.PAPER_NAMES)
-    for which in ("success", "timing"):
-        for ext in ("md", "csv", "tex"):
-            assert (out / f"{which}.{ext}").is_file()
-        lines = (out / f"{which}.csv").read_text().splitlines()
-        assert len(lines) == 13 and lines[0].split(",")[1:8] == [f"{r}_{which}" for r in ids]
-        assert len(lines[0].split(",")) == 1 + 7 + 8  # item, ours, the paper's 8 columns
-    claims = json.loads((out / "claims.json").read_text())["claims"]
-    assert len(claims) == 4 and all(c["verdict"] for c in claims)
-    assert "## Claims" in (out / "diamond.md").read_text()
-    # a second run reuses every stage and every evaluation
-    again = D.run("smoke", overrides=overrides, out=out, progress=False)
-    assert again["evaluated"] == [] and sorted(again["reused"]) == sorted(ids)
+        assert rec["seeds"] == ([0] if rid == "random" else [0, 1]) and rec["protocol"]["episodes"] == 2
+        assert set(rec["milestones"]) == set(S.PAPER_NAMES) and rec["crafter_score"] is not None
+        seed0 = json.loads((out / rid / "seed0.json").read_text())
+        assert seed0["config_hash"] and "git_commit" in seed0["provenance"] and len(seed0["episodes_detail"]) == 2
+        assert len(seed0["achievements"]) == 22
+        if rid == "random":
+            continue
+        cal = seed0["calibration"]
+        assert set(cal["teacher_forced"]) == {"reward", "termination"}
+        assert ("imagined" in cal) == (rid != "bc")  # BC from scratch has no world model to imagine in
+        assert cal["continuation_head"] == (rid in ("wm_bc", "dreamer4"))
+        wm = seed0["world_model"]
+        assert (wm is None) == (rid == "bc")
+        if wm:
+            assert wm["source"].startswith("runs:") and len(wm["dynamics_sha256"]) == 64
+    # the continuation head's training data: the contractor's (no deaths at smoke) and the weaker player's
+    agent = json.loads((tmp_path / "runs/diamond/wm_bc/seed1/agent/results.json").read_text())
+    assert agent["terminations"]["extra"]["train"]["deaths"] >= 1 and agent["extra_source"].endswith("-extra-random")
+    assert agent["config"]["seed"] == 1 and agent["config"]["loader"]["seed"] == 1
+    for name in ("success.md", "success.csv", "success.tex", "timing.md", "crafter.md", "crafter.csv",
+                 "calibration.md", "summary.md", "claims.json", "diamond.md"):
+        assert (out / name).is_file(), name
+    header = (out / "success.csv").read_text().splitlines()[0].split(",")
+    assert header[1:6] == [f"{r}_success" for r in rows]
+    crafter = (out / "crafter.md").read_text()
+    assert "Crafter score" in crafter and "reference only" in crafter and "DreamerV3 14.5" in crafter
+    claims = {c["id"]: c for c in json.loads((out / "claims.json").read_text())["claims"]}
+    assert claims["wm_bc_notask_later"]["verdict"] == "not evaluated"  # its rows were not run
+    assert claims["continuation_survival"]["verdict"] in ("reproduced", "contradicted", "inconclusive")
+    assert "## Calibration" in (out / "diamond.md").read_text()
+    # a second run reuses every stage and every evaluation; a later sitting adds seed 2 only
+    again = D.run("smoke", overrides=overrides, rows=rows, out=out, progress=False, seeds=[0, 1])
+    assert again["evaluated"] == [] and len(again["reused"]) == len(report["evaluated"])
+    more = D.run("smoke", overrides=overrides, rows=["wm_bc"], out=out, progress=False, seeds=[2])
+    assert more["evaluated"] == ["wm_bc@2"]
+    assert json.loads((out / "wm_bc.json").read_text())["seeds"] == [0, 1, 2]
+    with pytest.raises(ConfigError, match="not training seeds"):
+        D.run("smoke", overrides=overrides, rows=["wm_bc"], out=out, progress=False, seeds=[7])
+
+    # a shipped world model: exported from these runs as a bundle, selected by diamond.world_model
+    from dreamer4.world_model import export_world_model
+
+    bundle = tmp_path / "bundle"
+    export_world_model(tmp_path / "runs/tokenizer", tmp_path / "runs/dynamics", bundle)
+    out2 = tmp_path / "results-bundle"
+    rep = D.run("smoke", overrides=overrides + [f"diamond.world_model={bundle}"], rows=["wm_bc"], out=out2,
+                progress=False, seeds=[0])
+    rec = json.loads((out2 / "wm_bc" / "seed0.json").read_text())
+    card = json.loads((bundle / "dynamics.json").read_text())
+    assert rec["world_model"]["source"] == str(bundle) and rec["world_model"]["dynamics_sha256"] == card["sha256"]
+    assert rep["world_model"]["dynamics_config_hash"] == card["config_hash"]
+    assert "/world_models/" in rec["checkpoint"]  # its own agent runs, beside the bundle's unpacked weights

@@ -143,7 +143,7 @@ def write_diamond(root: Path) -> None:
                 if not m.mapped:
                     ms[m.name] = None
                     continue
-                alive = alive and rng.random() < skill[r.id]
+                alive = alive and rng.random() < skill.get(r.id, 0.7)  # A/B rows: a middling agent
                 t += int(rng.integers(5, 40))
                 ms[m.name] = t if alive else None
             episodes.append({"seed": s, "length": d.steps, "died": False, "milestones": ms, "achievements": {},

@@ -84,7 +84,8 @@ def test_keys_shapes_dtypes(ds):
     expect = {
         "image": ((B, T, 8, 8, 3), torch.uint8), "action": ((B, T), torch.int64),
         "action_mask": ((B, T), torch.bool), "reward": ((B, T), torch.float32),
-        "done": ((B, T), torch.bool), "events": ((B, T, E), torch.bool), "task": ((B,), torch.int64),
+        "done": ((B, T), torch.bool), "terminal": ((B, T), torch.bool), "events": ((B, T, E), torch.bool),
+        "task": ((B,), torch.int64),
         "task_reward": ((B, T), torch.float32), "relevant": ((B,), torch.bool),
         "single_image": ((B,), torch.bool), "episode": ((B,), torch.int64), "start": ((B,), torch.int64),
     }

@@ -13,6 +13,8 @@
   predicts). `PolicyHead` outputs logits of a categorical (Crafter) or vectorized binary
   (keyboard keys) distribution per action component; `reward` and `value` output symexp twohot
   logits over `agent.bins` bins (zero-initialised output layers, so both start at exactly 0).
+  `continuation` (with `agent.continuation`; a departure, docs/departures.md `continuation_head`):
+  one Bernoulli logit "the episode continues at frame t" (distance 0), the c_t of `eq:val`.
 - `AgentModel` = dynamics model + heads: one forward gives the world model's prediction and the
   agent features h (B, T, A·D) (the A agent-token outputs concatenated).
 
@@ -39,6 +41,10 @@ from dreamer4.nn.norms import RMSNorm
 # --------------------------------------------------------------------------- building blocks
 
 
+class TaskError(ConfigError):
+    """A task id the agent's task input does not know (one line at the CLI, exit 2)."""
+
+
 class TaskEmbedding(nn.Module):
     """Task ids (B,) → agent-token inputs (B, A, D); see the module docstring."""
 
@@ -53,8 +59,11 @@ class TaskEmbedding(nn.Module):
 
     def forward(self, task: Tensor) -> Tensor:
         task = task.long()
-        if bool(((task < 0) | (task >= self.num_tasks)).any()):
-            raise ValueError(f"task id {int(task.max())} outside [0, {self.num_tasks - 1}] (AGENT_TASKS)")
+        bad = (task < 0) | (task >= self.num_tasks)
+        if bool(bad.any()):
+            raise TaskError(f"task id {int(task[bad][0])} outside [0, {self.num_tasks - 1}]: the agent's task "
+                            f"input knows {self.num_tasks} tasks (heads.task_names: envs.tasks.AGENT_TASKS for "
+                            f"Crafter, the paper's 20 for VPT), and loader.tasks / the prompt ladder must index them")
         onehot = nn.functional.one_hot(task, self.num_tasks).to(self.proj.weight.dtype)
         if self.task_input == "none":
             onehot = torch.zeros_like(onehot)
@@ -153,8 +162,27 @@ class PolicyHead(MTPHead):
         return out if len(out) > 1 else out[self.space.components[0].name]
 
 
+class ContinuationHead(nn.Module):
+    """Features (..., F) → the logit of "the episode continues at this frame" (...)."""
+
+    # Starts at P(continue) = σ(5) ≈ 0.993 (deaths are rare: ~3e-4 per step in the small data), so an
+    # untrained head neither ends imagined rollouts nor dominates the first updates.
+    INIT_LOGIT = 5.0
+
+    def __init__(self, in_dim: int, hidden: int, layers: int):
+        super().__init__()
+        self.trunk, dim = mlp(in_dim, hidden, layers)
+        self.out = nn.Linear(dim, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.constant_(self.out.bias, self.INIT_LOGIT)
+
+    def forward(self, h: Tensor) -> Tensor:
+        return self.out(self.trunk(h))[..., 0]
+
+
 class AgentHeads(nn.Module):
-    """Task embedding + policy (MTP), reward (MTP, twohot) and value (twohot) heads."""
+    """Task embedding + policy (MTP), reward (MTP, twohot), value (twohot) and, with
+    `agent.continuation`, continuation (Bernoulli) heads."""
 
     def __init__(self, space: ActionSpace, width: int, cfg: AgentConfig, num_tasks: int):
         super().__init__()
@@ -165,6 +193,7 @@ class AgentHeads(nn.Module):
         self.reward = MTPHead(F, cfg.head_hidden, cfg.head_layers, cfg.bins, L.reward_distances(cfg.mtp),
                               zero_init=True)
         self.value = MTPHead(F, cfg.head_hidden, cfg.head_layers, cfg.bins, (0,), zero_init=True)
+        self.continuation = ContinuationHead(F, cfg.head_hidden, cfg.head_layers) if cfg.continuation else None
         self.register_buffer("bins", L.twohot_bins(cfg.bins, cfg.bin_range), persistent=False)
 
     # the quantities imagination and acting need (distance 1 policy, distance 0 reward)
@@ -179,6 +208,12 @@ class AgentHeads(nn.Module):
 
     def value_logits(self, h: Tensor) -> Tensor:
         return self.value(h, index=0)
+
+    def continue_prob(self, h: Tensor) -> Tensor:
+        """P(the episode continues at the current frame) (...); 1 without a continuation head (c_t ≡ 1)."""
+        if self.continuation is None:
+            return torch.ones(h.shape[:-1], device=h.device)
+        return torch.sigmoid(self.continuation(h).float())
 
 
 # --------------------------------------------------------------------------- world model + agent
@@ -253,11 +288,22 @@ class AgentModel(nn.Module):
 
 
 def load_agent(cfg: Config, path: str | Path, device: torch.device | str = "cpu") -> AgentModel:
-    """An `AgentModel` per `cfg` with the weights of an agent checkpoint (Phase 2 or 3)."""
-    from dreamer4.train.checkpoint import load_checkpoint
+    """An `AgentModel` per `cfg` with the weights of an agent checkpoint (Phase 2 or 3).
+
+    A continuation head the checkpoint has but `cfg` does not use is dropped (the Phase 3 A/B with
+    c_t ≡ 1 starts from a Phase 2 run that trained one); one `cfg` needs but the checkpoint lacks is
+    an error."""
+    from dreamer4.train.checkpoint import CheckpointError, load_checkpoint, load_weights
 
     model = AgentModel.from_config(cfg)
-    model.load_state_dict(load_checkpoint(path, map_location=device)["model"])
+    state = load_checkpoint(path, map_location=device)["model"]
+    has = any(k.startswith("heads.continuation.") for k in state)
+    if cfg.agent.continuation and not has:
+        raise CheckpointError(f"agent checkpoint {str(path)!r} has no continuation head (trained with "
+                              f"agent.continuation=false); retrain Phase 2 or set agent.continuation=false")
+    if has and not cfg.agent.continuation:
+        state = {k: v for k, v in state.items() if not k.startswith("heads.continuation.")}
+    load_weights(model, state, f"agent checkpoint {str(path)!r}")
     return model.to(device).eval()
 
 

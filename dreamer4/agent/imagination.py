@@ -13,8 +13,11 @@ Rollout bookkeeping (imagined states s_0 … s_H, features h_t = agent-token out
                at τ_ctx — exactly what the acting policy sees in the real env, `agent.policy`)
     r_{t+1}    reward head distance 0 at h_{t+1} (the reward of entering s_{t+1})
     v_t        value head at h_t
-    c_t        1: the world model has no termination head; imagined states never end
-Policy loss over s_0 … s_{H−1} with the actions a_1 … a_H; value loss on the same states.
+    c_t        with `agent.continuation`: the continuation head's P(s_t not terminal) at h_t, until
+               the first predicted end (P < ½), where c = 0 and the rollout stops counting
+               (`losses.predicted_ends`); without it 1 (imagined states never end)
+Policy loss over s_0 … s_{H−1} with the actions a_1 … a_H; value loss on the same states — only
+those before a predicted end (a terminal state takes no action).
 
 Notable choices
 - The transformer, task embedding and reward head are frozen (the paper's footnote: finetuning
@@ -139,17 +142,23 @@ def imagination_loss(agent: AgentModel, prior: PolicyHead, features: Tensor, act
     with torch.no_grad():
         reward = heads.reward_now(h)  # (B, H + 1): r_t of entering s_t (r_0 unused)
         value = L.twohot_decode(heads.value_logits(h), heads.bins)  # (B, H + 1)
-        cont = torch.ones_like(reward)
+        p_cont = heads.continue_prob(h)  # (B, H + 1); ones without a continuation head
+        if heads.continuation is not None:
+            cont, acts = L.predicted_ends(p_cont)
+        else:
+            cont, acts = p_cont, torch.ones(B, H, dtype=torch.bool, device=h.device)
         returns = L.lambda_returns(reward, value, cont, cfg.gamma, cfg.lam)  # (B, H)
         advantage = returns - value[:, :H]
         prior_logits = prior(h[:, :H], index=0)
     logits = heads.act_logits(h[:, :H])  # (B, H, O)
     log_prob = heads.policy.log_prob(logits, actions)
     kl = heads.policy.kl(logits, prior_logits)
-    pmpo, pm = L.pmpo_loss(log_prob, advantage, kl, cfg.pmpo_alpha, cfg.pmpo_beta)
+    pmpo, pm = L.pmpo_loss(log_prob, advantage, kl, cfg.pmpo_alpha, cfg.pmpo_beta, mask=acts)
     policy = sum(pmpo.values())
-    value_loss = L.value_loss(heads.value_logits(h[:, :H]), returns, heads.bins)
+    value_loss = L.value_loss(heads.value_logits(h[:, :H]), returns, heads.bins, mask=acts)
     metrics = {**{k: v.detach() for k, v in pmpo.items()}, **pm,
-               "return": returns.mean(), "reward": reward[:, 1:].mean(), "value": value.mean(),
+               "return": L.masked_mean(returns, acts), "reward": reward[:, 1:].mean(), "value": value.mean(),
+               "term_rate": (1 - p_cont[:, 1:]).mean(), "ended": (p_cont[:, 1:] < 0.5).any(1).float().mean(),  # share of rollouts with a predicted end
+               
                "entropy": heads.policy.entropy(logits).mean().detach(), "kl": kl.mean().detach()}
     return LossOutput(terms={"policy": policy_scale * policy, "value": value_scale * value_loss}, metrics=metrics)

@@ -22,6 +22,12 @@ hand computation (tests/test_agent_losses.py).
   R_t = r_{t+1} + γ c_{t+1} ((1 − λ) v_{t+1} + λ R_{t+1}),  R_H = v_H, where r_{t+1} is the reward
   of entering s_{t+1}. The paper writes r_t, c_t, v_t on the right with its own time index for
   rewards; with `v_t` literally the equation would bootstrap a state from its own value.
+- Continuation (c_t of `eq:val`; a departure, the paper does not say how c_t is obtained): a Bernoulli
+  head gives p_t = P(s_t is not terminal), trained by `continuation_nll` on the recorded deaths at
+  distance 0 (frame t terminal ⇔ the episode ended in death on entering it, which h_t can see).
+  `predicted_ends` turns the imagined p_t into the c_t of the returns: c_t = p_t (its expectation)
+  until the first predicted end e (the first t ≥ 1 with p_t < ½), c_e = 0, so no return looks past
+  it, and only s_0 … s_{e−1} are states that act (a mask for the policy and value losses).
 - PMPO (`eq:pol`): states with advantage A ≥ 0 form D+, A < 0 form D−; the loss is
   (1 − α)·mean_{D−} ln π(a|s) − α·mean_{D+} ln π(a|s) + β·mean_all KL[π ‖ π_prior]: separate
   means over the two sets (an empty set contributes 0), the *reverse* KL to the frozen prior.
@@ -181,6 +187,31 @@ def lambda_returns(reward: Tensor, value: Tensor, cont: Tensor, gamma: float, la
         ret = reward[:, t + 1] + gamma * cont[:, t + 1] * ((1 - lam) * value[:, t + 1] + lam * ret)
         out.append(ret)
     return torch.stack(out[::-1], dim=1)
+
+
+def continuation_nll(logits: Tensor, terminal: Tensor, mask: Tensor) -> Tensor:
+    """−ln p(continues_t) with target 1 − terminal_t: binary cross-entropy of the continuation logits
+    (..., ) at the frames where `mask` holds, mean over them (0 when there are none)."""
+    assert logits.shape == terminal.shape == mask.shape, \
+        f"logits {tuple(logits.shape)}, terminal {tuple(terminal.shape)}, mask {tuple(mask.shape)} must match"
+    nll = F.binary_cross_entropy_with_logits(logits.float(), 1.0 - terminal.float(), reduction="none")
+    return masked_mean(nll, mask.bool())
+
+
+def predicted_ends(cont_prob: Tensor, threshold: float = 0.5) -> tuple[Tensor, Tensor]:
+    """Imagined continuation probabilities p (B, H + 1) of s_0 … s_H → (c, acts):
+    c (B, H + 1) the c_t of `lambda_returns` — p_t before the first predicted end e (first t ≥ 1 with
+    p_t < threshold), 0 at e and after it; acts (B, H) True for the states s_0 … s_{H−1} that come
+    before e (they take an action and enter the policy and value losses). Entry 0 of p is the last
+    context frame, a real one: c_0 is unused and s_0 always acts."""
+    assert cont_prob.ndim == 2 and cont_prob.shape[1] >= 2, f"cont_prob must be (B, H + 1 ≥ 2), got {tuple(cont_prob.shape)}"
+    p = cont_prob.float()
+    end = p < threshold
+    end[:, 0] = False
+    ended = torch.cumsum(end.long(), dim=1) > 0  # (B, H + 1): at or after the first end
+    c = torch.where(ended, torch.zeros_like(p), p)
+    before = torch.cumsum(ended.long(), dim=1) == 0  # strictly before the first end
+    return c, before[:, :-1]
 
 
 def value_loss(value_logits: Tensor, returns: Tensor, bins: Tensor, mask: Tensor | None = None) -> Tensor:

@@ -20,6 +20,8 @@ Batch dict (torch tensors; `action` is a dict of them for a multi-component acti
                                    every episode's reset frame (no action led to it)
     reward        (B, T) float32   env reward on entering frame t
     done          (B, T) bool      the episode terminated on entering frame t (death/time limit)
+    terminal      (B, T) bool      frame t is terminal: the episode ended there in death (discount 0),
+                                   the targets of the agent's continuation head (a time limit is not)
     events        (B, T, E) bool   columns = `loader.event_names` (all achievements)
     task          (B,) int64       index into `loader.tasks` (the agent's one-hot task ids; see
                                    "Tasks" below): relevant items → the task whose event the window
@@ -182,6 +184,7 @@ class SequenceLoader:
         self.action = np.empty(n, np.int64)  # keyboard_mouse: the mouse class (the episodes' `action`)
         self.reward = np.empty(n, np.float32)
         self.done = np.empty(n, bool)
+        self.terminal = np.empty(n, bool)
         self.events = np.empty((n, len(self.event_names)), bool)
         if multi:
             keys = next(c for c in self.action_space.components if c.name == "keys")
@@ -201,6 +204,7 @@ class SequenceLoader:
             sl = slice(self.ep_start[i], self.ep_start[i + 1])
             self.image[sl], self.action[sl], self.reward[sl] = ep.image, ep.action, ep.reward
             self.done[sl], self.events[sl] = ep.done, ep.events
+            self.terminal[sl] = ep.done & (ep.discount == 0)  # death, not a time limit
             if multi:
                 k, m = ep.extras["action_keys"], ep.extras["action_mouse"]
                 if k.shape[1] != keys.size or m.min() < 0 or m.max() >= mouse.size:
@@ -294,6 +298,7 @@ class SequenceLoader:
             "action_mask": mask,
             "reward": self.reward[idx],
             "done": self.done[idx],
+            "terminal": self.terminal[idx],
             "events": events,
             "task": s["task"],
             "task_reward": task_reward.astype(np.float32),

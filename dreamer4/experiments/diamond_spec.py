@@ -4,8 +4,14 @@ and key), and each row's config. Shared by the runner (`dreamer4.experiments.dia
 tables (`dreamer4.experiments.diamond_report`), which read result files only.
 
 Row config order: profile → --config files → spec `base` → `profiles.<profile>` → the `from` row's
-overrides → the row's → command line (`row_config`). Milestone names are the paper's items
-(`PAPER_NAMES`); `MAPPED` are those with a Crafter achievement (docs/tasks.md).
+overrides → the row's → `training.<profile>.<phase>` (the row's training phase: `agent` for Phase 2
+rows, `imagine` for Phase 3 rows) → command line (`row_config`); a learned row at training seed S
+then gets `seed = loader.seed = S` (`seeded`). Milestone names are the paper's items (`PAPER_NAMES`);
+`MAPPED` are those with a Crafter achievement (docs/tasks.md).
+
+Claims carry their verdict rule (`expect`, `tolerance`, fixed before the run) and are decided by the
+interval rules of `dreamer4.report.claims` on per-seed values (`CLAIM_KINDS`: the metric each kind
+compares as a ratio better / worse).
 """
 
 from __future__ import annotations
@@ -23,6 +29,13 @@ from dreamer4.envs.tasks import MILESTONES
 
 SPEC = Path(__file__).resolve().parents[2] / "ablations" / "diamond.yaml"
 ROW_KINDS = ("random", "contractor", "agent", "imagine")
+LEARNED = ("agent", "imagine")
+# claim kind → (what the per-seed value is, the direction the paper's claim predicts for better/worse)
+CLAIM_KINDS = {"success": "mean per-episode fraction of the milestones reached",
+               "speed": "mean env steps to the milestones both rows reach",
+               "survival": "mean episode length (env steps)",
+               "crafter": "Crafter score (Hafner 2021) over the 22 achievements"}
+EXPECTS = ("increase", "decrease", "no_increase", "no_decrease", "no_change")
 PAPER_NAMES = {"log": "Log", "planks": "Planks", "crafting_table": "Crafting table", "stick": "Stick",
                "wooden_pickaxe": "Wooden pickaxe", "cobblestone": "Cobblestone", "stone_pickaxe": "Stone pickaxe",
                "iron_ore": "Iron ore", "furnace": "Furnace", "iron_ingot": "Iron ingot",
@@ -36,7 +49,9 @@ MAPPED = {m.name: m.achievement for m in MILESTONES if m.mapped}
 _ID = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
-TOP_KEYS = ("version", "experiment", "description", "base", "profiles", "rows", "claims", "paper")
+TOP_KEYS = ("version", "experiment", "description", "base", "profiles", "training", "seeds", "rows", "claims",
+            "paper", "scoreboard")
+CLAIM_KEYS = ("id", "name", "kind", "better", "worse", "milestones", "expect", "tolerance")
 ROW_KEYS = ("id", "name", "kind", "paper", "overrides", "from")
 
 
@@ -59,6 +74,9 @@ class Spec:
     version: int
     path: str
     profiles: dict = dataclasses.field(default_factory=dict)  # {profile: overrides after `base`}
+    training: dict = dataclasses.field(default_factory=dict)  # {profile: {"agent"|"imagine": overrides}}
+    seeds: tuple[int, ...] = (0,)  # training seeds of the learned rows
+    scoreboard: dict = dataclasses.field(default_factory=dict)  # published Crafter scores (reference only)
 
     def row(self, rid: str) -> Row:
         for r in self.rows:
@@ -104,19 +122,44 @@ def load_spec(path: str | Path = SPEC) -> Spec:
         for item, values in (paper.get(table) or {}).items():
             if item not in PAPER_NAMES or len(values) != len(cols):
                 raise ConfigError(f"{path}: paper.{table}.{item}: unknown item or not {len(cols)} values")
+    claim_ids = []
     for c in data.get("claims") or []:
-        if c.get("kind") not in ("success", "speed") or c.get("better") not in ids or c.get("worse") not in ids:
-            raise ConfigError(f"{path}: claim {c.get('name')!r} needs kind success|speed and row ids better/worse")
-        bad = [m for m in c.get("milestones", []) if m not in MAPPED]
-        if bad or not c.get("milestones"):
-            raise ConfigError(f"{path}: claim {c.get('name')!r}: milestones must be mapped ones, got {bad}")
+        bad_keys = set(c) - set(CLAIM_KEYS)
+        if bad_keys or not _ID.match(str(c.get("id", ""))) or "name" not in c:
+            raise ConfigError(f"{path}: claim {c!r} needs an id (lower_snake) and a name; unknown keys "
+                              f"{sorted(bad_keys)} (valid: {', '.join(CLAIM_KEYS)})")
+        claim_ids.append(c["id"])
+        if c.get("kind") not in CLAIM_KINDS or c.get("better") not in ids or c.get("worse") not in ids:
+            raise ConfigError(f"{path}: claim {c['id']!r} needs kind {'|'.join(CLAIM_KINDS)} and row ids better/worse")
+        if c.get("expect") not in EXPECTS or not isinstance(c.get("tolerance"), (int, float)) or c["tolerance"] < 0:
+            raise ConfigError(f"{path}: claim {c['id']!r} needs expect in {EXPECTS} and a tolerance ≥ 0 "
+                              f"(the verdict rule is fixed before the run)")
+        if c["kind"] in ("success", "speed"):
+            bad = [m for m in c.get("milestones", []) if m not in MAPPED]
+            if bad or not c.get("milestones"):
+                raise ConfigError(f"{path}: claim {c['id']!r}: milestones must be mapped ones, got {bad}")
+        elif c.get("milestones"):
+            raise ConfigError(f"{path}: claim {c['id']!r} of kind {c['kind']} takes no milestones")
+    if len(set(claim_ids)) != len(claim_ids):
+        raise ConfigError(f"{path}: claim ids must be unique: {claim_ids}")
     profiles = data.get("profiles") or {}
     if not isinstance(profiles, dict) or set(profiles) - set(PROFILES):
         raise ConfigError(f"{path}: profiles must map profile names ({', '.join(PROFILES)}) to overrides, "
                           f"got {profiles!r}")
+    training = data.get("training") or {}
+    if not isinstance(training, dict) or set(training) - set(PROFILES) or any(
+            not isinstance(v, dict) or set(v) - {"agent", "imagine"} for v in training.values()):
+        raise ConfigError(f"{path}: training must map profile names to {{agent: overrides, imagine: overrides}}, "
+                          f"got {training!r}")
+    seeds = data.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or any(not isinstance(x, int) or x < 0 for x in seeds) \
+            or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{path}: seeds must be a non-empty list of distinct integers ≥ 0, got {seeds!r}")
     return Spec(tuple(rows), _pairs(data.get("base"), f"{path} base"), tuple(data.get("claims") or ()),
                 paper, int(data.get("version", 0)), str(path),
-                {k: _pairs(v, f"{path} profiles.{k}") for k, v in profiles.items()})
+                {k: _pairs(v, f"{path} profiles.{k}") for k, v in profiles.items()},
+                {p: {ph: _pairs(o, f"{path} training.{p}.{ph}") for ph, o in v.items()} for p, v in training.items()},
+                tuple(seeds), dict(data.get("scoreboard") or {}))
 
 
 def _as_overrides(pairs: Sequence[tuple[str, Any]]) -> list[str]:
@@ -127,11 +170,19 @@ def _as_overrides(pairs: Sequence[tuple[str, Any]]) -> list[str]:
 def row_config(spec: Spec, row: Row | None, profile: str, overrides: Sequence[str] = (),
                files: Sequence[str | Path] = ()) -> Config:
     """profile → `files` (--config) → spec `base` → `profiles.<profile>` → `from` row's overrides →
-    row's → command line. `row=None`: the shared base config (data, tokenizer, world model,
-    evaluation settings)."""
+    row's → `training.<profile>.<phase>` → command line. `row=None`: the shared base config (data,
+    tokenizer, world model, evaluation settings)."""
     pairs = list(spec.base) + list(spec.profiles.get(profile, ()))
     if row is not None and row.source is not None:
         pairs += list(spec.row(row.source).overrides)
     if row is not None:
         pairs += list(row.overrides)
+        if row.kind in LEARNED:
+            pairs += list(spec.training.get(profile, {}).get(row.kind, ()))
     return load_config(profile, files=files, overrides=_as_overrides(pairs) + list(overrides))
+
+
+def seeded(cfg: Config, seed: int) -> Config:
+    """A learned row at training seed S: `seed` and `loader.seed` set to S (init, objective noise, data
+    order, acting noise), so rows at one seed share their draws (paired, as the cascade's)."""
+    return dataclasses.replace(cfg, seed=seed, loader=dataclasses.replace(cfg.loader, seed=seed))

@@ -8,7 +8,8 @@ Sources, per profile:
   docs/cascade.md "Verdicts");
 - action generalization (`results/actgen/<profile>/claims.csv`): the verdicts and paired-bootstrap
   intervals its table wrote (`dreamer4.experiments.actgen_report`, the spec's `claims`), read as they are;
-- the diamond challenge (`results/diamond/<profile>/claims.json`): its own verdicts (z-tests).
+- the diamond challenge (`results/diamond/<profile>/claims.json`): its own verdicts (spec v2: ratio intervals
+  over training seeds, `dreamer4.report.claims`; v1: z-tests).
 A source whose results are missing or not current is listed with the command that makes it; no
 number is ever filled in.
 """
@@ -154,7 +155,8 @@ def _diamond_lines(profile: str, results: Path) -> list[str]:
     lines += [f"Code · CPU · precision: {_provenance(records)}.", "", "| claim | verdict | evidence |",
               "|:---|:---|:---|"]
     for c in data["claims"]:
-        lines.append(f"| {c['name']} | **{c['verdict']}** | {c.get('detail', '')} (z = {c.get('z', float('nan')):.2f}) |")
+        z = f" (z = {c['z']:.2f})" if c.get("z") is not None else ""  # spec v1 claims were z-tests; v2's carry intervals
+        lines.append(f"| {c['name']} | **{c['verdict']}** | {c.get('detail', '')}{z} |")
     return lines + [""]
 
 

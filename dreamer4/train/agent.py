@@ -11,8 +11,13 @@ the world model's prediction and the agent features:
               (`frame_mask`), "to avoid optimistic generations";
     bc        MTP −ln π(a_{t+n} | h_t), n = 1 … L, only on the relevant items (labelled actions);
     reward    MTP symexp-twohot −ln p(r_{t+n} | h_t), n = 0 … L−1, on `agent.reward_items`;
-each divided by its running RMS (as in pretraining) and weighted by `agent.*_scale`.
-The reward target is the loader's `task_reward` (+1 where the item's task event fires).
+    continuation  (`agent.continuation`) Bernoulli −ln p(continues_t | h_t) against the recorded
+              deaths (`terminal`), on every item with temporal context, extra-source items included;
+each divided by its running RMS (as in pretraining) and weighted by `agent.*_scale`; which items
+each term sees is `loss_items` (tested). The reward target is the loader's `task_reward` (+1 where
+the item's task event fires). `agent.extra_source` appends `agent.extra_items` windows of a
+labelled extra dataset (weaker players, for their deaths) to every batch; only the continuation
+term sees them.
 `agent.world_model=false` (BC): the same network randomly initialised, clean inputs (τ = 1, d = d_min),
 BC + reward only — "behavioural cloning from scratch" (with `agent.relevant_frac=1`: only the
 relevant subset, as the paper's BC rows). `agent.task_input=none` gives the no-task variants.
@@ -36,6 +41,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
+import json
 import statistics
 import time
 import warnings
@@ -55,6 +62,7 @@ from dreamer4.tokenizer import Tokenizer
 from dreamer4.train.distributed import is_main
 from dreamer4.train.logging import RunDir, read_metrics
 from dreamer4.train.loop import RunningRMS, resolve_device, train_loop, weighted_sum
+from dreamer4.train.checkpoint import CheckpointError
 from dreamer4.train.tokenizer import BatchStream
 
 
@@ -65,6 +73,12 @@ def default_paths(cfg: Config) -> dict[str, Path]:
     runs = cfg.path(cfg.runs_dir)
     return {"tokenizer": runs / "tokenizer", "dynamics": runs / "dynamics" / "checkpoints" / "last.pt",
             "agent": runs / "agent", "imagine": runs / "imagine", "latents": runs / "latents"}
+
+
+def extra_latents_dir(cfg: Config, latents_dir: str | Path) -> Path:
+    """The extra source's latent cache (`agent.extra_source`): beside the main cache `latents_dir`, by
+    the same tokenizer."""
+    return Path(f"{latents_dir}-extra-{cfg.agent.extra_source}")
 
 
 def load_tokenizer(cfg: Config, run_dir: str | Path, device: torch.device | str = "cpu") -> Tokenizer:
@@ -106,6 +120,101 @@ def make_loader(cfg: Config, loader_cfg, split: str, data_dir: Path, latents_dir
     return SequenceLoader(data_dir, loader_cfg, split)
 
 
+def concat_batches(a: dict, b: dict) -> dict:
+    """Two batch dicts of the same T stacked along B (dict-valued actions per component), with
+    `extra` (B,) marking b's items: the extra source's windows after the main batch's."""
+    def cat(x, y):
+        if isinstance(x, dict):
+            return {k: cat(x[k], y[k]) for k in x}
+        return torch.cat([x, y.to(x.device)], dim=0)
+
+    shared = [k for k in a if k in b and k != "extra"]
+    out = {k: cat(a[k], b[k]) for k in shared}
+    Ba, Bb = a["relevant"].shape[0], b["relevant"].shape[0]
+    out["extra"] = torch.cat([torch.zeros(Ba, dtype=torch.bool), torch.ones(Bb, dtype=torch.bool)]).to(a["relevant"].device)
+    return out
+
+
+class WithExtra:
+    """Random-access batches `fn(i)`: the main batch i with the extra source's batch i appended."""
+
+    def __init__(self, main, extra):
+        self.main, self.extra = main, extra
+
+    def __call__(self, index: int) -> dict:
+        return concat_batches(self.main(index), self.extra(index))
+
+
+def extra_loader_config(cfg: Config, loader_cfg):
+    """The extra source's sampler: uniform windows (its deaths at their natural rate, so the head is
+    not taught an inflated one), `agent.extra_items` per batch, the main loader's length schedule (same
+    T at every index), its own stream."""
+    return dataclasses.replace(loader_cfg, batch_size=cfg.agent.extra_items, relevant_frac=0.0, single_image_frac=0.0,
+                               seed=loader_cfg.seed + 1)
+
+
+def check_terminations(cfg: Config, data_dir: Path, extra_dir: Path | None) -> dict | None:
+    """Termination statistics of the training data (`dreamer4.data.terminations`); with
+    `agent.continuation` an episode set without a single death is an error (the head would learn
+    "never ends")."""
+    if not cfg.agent.continuation:
+        return None
+    from dreamer4.data.terminations import describe, termination_stats
+
+    stats = {"data": termination_stats(data_dir)}
+    if extra_dir is not None:
+        stats["extra"] = termination_stats(extra_dir)
+    if not any(st["train"]["deaths"] for st in stats.values()):
+        where = str(data_dir) + (f" and {extra_dir}" if extra_dir is not None else "")
+        raise DatasetError(f"agent.continuation=true but no train episode of {where} ends in death "
+                           f"(done with discount 0), so the continuation head has nothing to learn; record "
+                           f"deaths (agent.extra_source=random) or set agent.continuation=false")
+    for name, st in stats.items():
+        if is_main():
+            print(f"terminations ({name}) {describe(st, 'train')}")
+    return stats
+
+
+def world_model_identity(dynamics_ckpt: str | Path) -> dict:
+    """What an agent starts from: a label, the dynamics config hash and the sha256 of its weights. A
+    bundle unpacked by the diamond harness carries its card's identity in `world_model.json` beside
+    its `checkpoints/`; a training run's comes from its `results.json` and the checkpoint's bytes."""
+    path = Path(dynamics_ckpt)
+    run = path.parent.parent
+    if (run / "world_model.json").is_file():
+        return json.loads((run / "world_model.json").read_text())
+    record = json.loads((run / "results.json").read_text()) if (run / "results.json").is_file() else {}
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"source": f"runs:{run}", "dynamics_config_hash": record.get("config_hash"), "dynamics_sha256": h.hexdigest()}
+
+
+def _wm_key(wm: dict) -> tuple:
+    return (wm.get("dynamics_config_hash"), wm.get("dynamics_sha256"))
+
+
+def check_world_model(made_on: dict | None, expected: dict | None, what: str) -> None:
+    """An agent made on one world model must not be used with another: a one-line `CheckpointError`.
+    Nothing to compare (BC from scratch, or a record from before identities were kept) passes."""
+    if not made_on or not expected or _wm_key(made_on) == _wm_key(expected):
+        return
+
+    def name(wm):
+        return (f"{wm.get('source')} (dynamics config {wm.get('dynamics_config_hash')}, "
+                f"sha256 {str(wm.get('dynamics_sha256'))[:12]}…)")
+
+    raise CheckpointError(f"{what} was made on world model {name(made_on)}, but this run uses {name(expected)}; "
+                          f"retrain it on this world model or select the other one (diamond.world_model)")
+
+
+def agent_record(agent_ckpt: str | Path) -> dict:
+    """The `results.json` of the run that wrote `<run>/checkpoints/last.pt` ({} when there is none)."""
+    path = Path(agent_ckpt).parent.parent / "results.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
 def holdout_batch(cfg: Config, loader_cfg, data_dir: Path, latents_dir: Path | None, batches_fn) -> dict:
     """A fixed holdout batch (batch 0 of the holdout split): event windows where the holdout has
     any, uniform windows otherwise (a tiny holdout may hold no event)."""
@@ -141,29 +250,50 @@ def _mtp_action(space, action, distances, valid):
     return (out if len(out) > 1 else out[space.components[0].name]), mask
 
 
+def loss_items(batch: dict, cfg: Config, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """Which items (B,) each Phase 2 loss sees — paper §4.1 "Data mixture": BC only on the relevant
+    half, the dynamics loss only on the uniform half, reward modelling on the mixture
+    (`agent.reward_items: all`; `relevant` is the A/B). The extra source (`batch["extra"]`) feeds the
+    continuation head only. Single images (no temporal context) train only the dynamics loss."""
+    B = batch["relevant"].shape[0]
+    relevant = batch["relevant"].to(device).bool()
+    single = batch["single_image"].to(device).bool()
+    extra = batch["extra"].to(device).bool() if "extra" in batch else torch.zeros(B, dtype=torch.bool, device=device)
+    main = ~extra
+    return {"bc": relevant & main,
+            "reward": (relevant if cfg.agent.reward_items == "relevant" else ~single) & main,
+            "dynamics": ~relevant & main,
+            "continuation": ~single}
+
+
 def agent_terms(model: AgentModel, h: torch.Tensor, batch: dict, cfg: Config) -> tuple[dict, dict]:
-    """BC and reward terms of `eq:bcrm` on features h (B, T, F) for one batch (see module doc)."""
+    """BC, reward (and continuation) terms of `eq:bcrm` on features h (B, T, F) for one batch."""
     heads, space = model.heads, model.space
     B, T = h.shape[:2]
-    relevant = batch["relevant"].to(h.device).bool()
+    items = loss_items(batch, cfg, h.device)
     action = to_device(batch["action"], h.device)
     valid = batch["action_mask"].to(h.device).bool()
     targets, mask = _mtp_action(space, action, heads.policy.distances, valid)
-    mask = mask & relevant[:, None, None]
+    mask = mask & items["bc"][:, None, None]
     logits = heads.policy(h)  # (B, T, L, O)
     bc = L.mtp_nll(heads.policy.log_prob(logits, targets), mask)
 
     reward = batch["task_reward"].to(h.device).float()
     r_targets, r_mask = L.mtp_targets(reward, heads.reward.distances)
-    if cfg.agent.reward_items == "relevant":
-        items = relevant
-    else:  # every item with temporal context (single images have none)
-        items = ~batch["single_image"].to(h.device).bool()
-    r_mask = r_mask & items[:, None, None]
+    r_mask = r_mask & items["reward"][:, None, None]
     r_logits = heads.reward(h)  # (B, T, L, K)
     reward_term = L.mtp_nll(-L.twohot_nll(r_logits, r_targets, heads.bins), r_mask)
+    terms = {"bc": bc, "reward": reward_term}
 
     metrics = {"bc_items": mask[:, :, 0].any(1).float().sum(), "reward_items": r_mask[:, :, 0].any(1).float().sum()}
+    if heads.continuation is not None:
+        terminal = batch["terminal"].to(h.device).bool()
+        c_mask = items["continuation"][:, None].expand(B, T)
+        c_logits = heads.continuation(h)  # (B, T): distance 0, frame t terminal ⇔ died on entering it
+        terms["continuation"] = L.continuation_nll(c_logits, terminal, c_mask)
+        with torch.no_grad():
+            metrics["terminal_frames"] = (terminal & c_mask).float().sum()
+            metrics["term_rate_pred"] = L.masked_mean(1 - torch.sigmoid(c_logits.float()), c_mask)
     if len(space.components) == 1 and space.components[0].kind == "categorical":
         m1 = mask[:, :, 0]
         hit = (logits[:, :, 0].argmax(-1) == targets[:, :, 0]) & m1
@@ -172,13 +302,15 @@ def agent_terms(model: AgentModel, h: torch.Tensor, batch: dict, cfg: Config) ->
         pred = L.twohot_decode(r_logits[:, :, 0], heads.bins)  # distance 0
         m0 = r_mask[:, :, 0]
         metrics["reward_mae"] = ((pred - r_targets[:, :, 0]).abs() * m0).sum() / m0.float().sum().clamp_min(1.0)
-    return {"bc": bc, "reward": reward_term}, {k: v.detach() for k, v in metrics.items()}
+    return terms, {k: v.detach() for k, v in metrics.items()}
 
 
 def phase2_scales(cfg: Config) -> dict[str, float]:
     scales = {"bc": cfg.agent.bc_scale, "reward": cfg.agent.reward_scale}
     if cfg.agent.world_model:
         scales["dynamics"] = cfg.agent.dynamics_scale
+    if cfg.agent.continuation:
+        scales["continuation"] = cfg.agent.continuation_scale
     return scales
 
 
@@ -201,7 +333,7 @@ def agent_forward(model: AgentModel, batch: dict, cfg: Config, device: torch.dev
 
     terms, metrics = {}, {}
     if cfg.agent.world_model:
-        uniform = ~batch["relevant"].to(device).bool()[:, None].expand(B, T)
+        uniform = loss_items(batch, cfg, device)["dynamics"][:, None].expand(B, T)
         out = dynamics_loss(f, z1, cfg.objective, generator=generator, frame_mask=uniform)
         terms["dynamics"] = out.terms["dynamics"]
         metrics.update(out.metrics)
@@ -269,8 +401,9 @@ def _inputs(cfg: Config, tokenizer_dir, latents_dir, device) -> tuple[Tokenizer 
 
 
 def fit_agent(cfg: Config, run_dir: str | Path, batches, holdout: dict, dynamics_ckpt: str | Path | None = None,
-              device: torch.device | None = None) -> dict:
-    """Phase 2 on any resumable iterator of batch dicts with `z` (see `train_agent`)."""
+              device: torch.device | None = None, extra_record: dict | None = None) -> dict:
+    """Phase 2 on any resumable iterator of batch dicts with `z` (see `train_agent`); `extra_record`
+    joins the run's results.json (the world model's identity, termination statistics)."""
     device = device or _setup(cfg)
     model = AgentModel.from_config(cfg)
     run = RunDir(run_dir)
@@ -296,7 +429,7 @@ def fit_agent(cfg: Config, run_dir: str | Path, batches, holdout: dict, dynamics
     record.update({"kind": "agent", "world_model": cfg.agent.world_model, "task_input": cfg.agent.task_input,
                    "params": num_params(model), "head_params": num_params(model.heads),
                    "init_from": str(dynamics_ckpt) if cfg.agent.world_model else None,
-                   "loss_rms": norm.rms(), **_summary(run, summary)})
+                   "loss_rms": norm.rms(), **(extra_record or {}), **_summary(run, summary)})
     run.finish(record)
     return record
 
@@ -310,21 +443,51 @@ def train_agent(cfg: Config, run_dir: str | Path | None = None, data_dir: str | 
     paths = default_paths(cfg)
     run_dir = Path(run_dir) if run_dir is not None else paths["agent"]
     data_dir = Path(data_dir) if data_dir is not None else cfg.path(cfg.data_dir)
-    device = _setup(cfg)
-    lc = dataclasses.replace(cfg.loader, relevant_frac=cfg.agent.relevant_frac)
-    if not cfg.agent.world_model:
-        lc = dataclasses.replace(lc, single_image_frac=0.0)  # no dynamics loss: nothing uses single images
-    tok, latents_dir = _inputs(cfg, tokenizer_dir, latents_dir, device)
-    train = make_loader(cfg, lc, "train", data_dir, latents_dir)
-    enc = LatentBatches(train, tok, device)
-    holdout = holdout_batch(cfg, lc, data_dir, latents_dir, enc.encode)
+    from dreamer4.agent.heads import task_names
+    from dreamer4.data.terminations import extra_collect_command, extra_data_dir
+
+    extra_dir = None
+    if cfg.agent.extra_source != "none":
+        extra_dir = Path(extra_data_dir(cfg))
+        if not (extra_dir / "manifest.json").is_file():
+            raise FileNotFoundError(f"no extra-source dataset at {str(extra_dir)!r} (agent.extra_source="
+                                    f"{cfg.agent.extra_source}); record it with `{extra_collect_command(cfg)}`")
     dyn = None
     if cfg.agent.world_model:
         dyn = Path(dynamics_ckpt) if dynamics_ckpt is not None else paths["dynamics"]
         if not dyn.is_file():
             raise FileNotFoundError(f"no dynamics checkpoint at {str(dyn)!r}; run `dreamer4 train dynamics` first "
                                     f"(or agent.world_model=false for BC from scratch)")
-    record = fit_agent(cfg, run_dir, BatchStream(enc), holdout, dynamics_ckpt=dyn, device=device)
+    n_tasks = len(task_names(cfg.dynamics.action_space))
+    if cfg.loader.tasks is not None and len(cfg.loader.tasks) > n_tasks:
+        raise ConfigError(f"loader.tasks gives {len(cfg.loader.tasks)} task ids but the agent's task input knows "
+                          f"{n_tasks} (heads.task_names for dynamics.action_space={cfg.dynamics.action_space})")
+    terminations = check_terminations(cfg, data_dir, extra_dir)  # before anything slow is loaded
+    device = _setup(cfg)
+    lc = dataclasses.replace(cfg.loader, relevant_frac=cfg.agent.relevant_frac)
+    if not cfg.agent.world_model:
+        lc = dataclasses.replace(lc, single_image_frac=0.0)  # no dynamics loss: nothing uses single images
+    tok, latents_dir = _inputs(cfg, tokenizer_dir, latents_dir, device)
+    train = make_loader(cfg, lc, "train", data_dir, latents_dir)
+    if len(train.tasks) > n_tasks:  # the dataset's own task columns (loader.tasks unset)
+        raise ConfigError(f"loader.tasks gives {len(train.tasks)} task ids but the agent's task input knows "
+                          f"{n_tasks} (heads.task_names for dynamics.action_space={cfg.dynamics.action_space})")
+    enc = LatentBatches(train, tok, device)
+    batches = enc
+    if extra_dir is not None:
+        extra_latents = None
+        if latents_dir is not None:
+            extra_latents = extra_latents_dir(cfg, latents_dir)
+            if not extra_latents.is_dir():
+                raise FileNotFoundError(f"no latent cache of the extra source at {str(extra_latents)!r}; run "
+                                        f"`dreamer4 encode --data {extra_dir} --out {extra_latents}` first")
+        extra = make_loader(cfg, extra_loader_config(cfg, lc), "train", extra_dir, extra_latents)
+        batches = WithExtra(enc, LatentBatches(extra, tok, device))
+    holdout = holdout_batch(cfg, lc, data_dir, latents_dir, enc.encode)
+    record = fit_agent(cfg, run_dir, BatchStream(batches), holdout, dynamics_ckpt=dyn, device=device,
+                       extra_record={"world_model": world_model_identity(dyn) if dyn is not None else None,
+                                     "terminations": terminations,
+                                     "extra_source": str(extra_dir) if extra_dir is not None else None})
     final = record["final"]
     if is_main():  # one summary line per run, not per rank
         print(f"agent: {record['steps']} steps in {record['train_time_s']:.0f}s; holdout BC nll "
@@ -367,7 +530,7 @@ def evaluate_imagine(model: AgentModel, prior, holdout: dict, cfg: Config, devic
 
 
 def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent_ckpt: str | Path,
-                device: torch.device | None = None) -> dict:
+                device: torch.device | None = None, extra_record: dict | None = None) -> dict:
     """Phase 3 on any resumable iterator of context batches (dicts with `z`, `action`,
     `action_mask`, `task`; `imagine.context` frames each)."""
     check_imagine(cfg)
@@ -396,22 +559,29 @@ def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent
     record = run_record(cfg)
     record.update({"kind": "imagine", "init_from": str(agent_ckpt), "params": num_params(model),
                    "trained_params": sum(p.numel() for p in model.parameters() if p.requires_grad),
-                   **_summary(run, summary)})
+                   **(extra_record or {}), **_summary(run, summary)})
     run.finish(record)
     return record
 
 
 def train_imagine(cfg: Config, run_dir: str | Path | None = None, agent_ckpt: str | Path | None = None,
                   data_dir: str | Path | None = None, tokenizer_dir: str | Path | None = None,
-                  latents_dir: str | Path | None = None) -> dict:
+                  latents_dir: str | Path | None = None, world_model: dict | None = None) -> dict:
     """`dreamer4 train imagine`: Phase 3 from the Phase 2 checkpoint `agent_ckpt` (default
-    `<runs_dir>/agent/checkpoints/last.pt`); inputs as `train_agent`'s."""
+    `<runs_dir>/agent/checkpoints/last.pt`); inputs as `train_agent`'s. The world model imagination
+    runs in is the one the Phase 2 run was finetuned from; `world_model` (an identity,
+    `world_model_identity`; default: that of `<runs_dir>/dynamics` if it exists) must match the one the
+    Phase 2 run recorded — an agent made on another world model is an error."""
     check_imagine(cfg)
     paths = default_paths(cfg)
     run_dir = Path(run_dir) if run_dir is not None else paths["imagine"]
     agent_ckpt = Path(agent_ckpt) if agent_ckpt is not None else paths["agent"] / "checkpoints" / "last.pt"
     if not agent_ckpt.is_file():
         raise FileNotFoundError(f"no agent checkpoint at {str(agent_ckpt)!r}; run `dreamer4 train agent` first")
+    if world_model is None and paths["dynamics"].is_file():
+        world_model = world_model_identity(paths["dynamics"])
+    made_on = agent_record(agent_ckpt).get("world_model")
+    check_world_model(made_on, world_model, f"agent checkpoint {str(agent_ckpt)!r}")
     data_dir = Path(data_dir) if data_dir is not None else cfg.path(cfg.data_dir)
     device = _setup(cfg)
     ic = cfg.imagine
@@ -422,7 +592,8 @@ def train_imagine(cfg: Config, run_dir: str | Path | None = None, agent_ckpt: st
     enc = LatentBatches(train, tok, device)
     holdout = holdout_batch(cfg, lc, data_dir, latents_dir, enc.encode)
     t0 = time.perf_counter()
-    record = fit_imagine(cfg, run_dir, BatchStream(enc), holdout, agent_ckpt, device=device)
+    record = fit_imagine(cfg, run_dir, BatchStream(enc), holdout, agent_ckpt, device=device,
+                         extra_record={"world_model": made_on})
     final = record["final"]
     if is_main():  # one summary line per run, not per rank
         print(f"imagine: {record['steps']} steps in {time.perf_counter() - t0:.0f}s; holdout imagined return "
