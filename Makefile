@@ -140,3 +140,17 @@ scorecard: install
 
 scorecard-check: install
 	$(PY) -m dreamer4.report.scorecard --profile $(PROFILE) --results $(RESULTS) --check
+
+# Play inside the world model in the browser (docs/play.md): the golden model at http://127.0.0.1:8765/
+# (loopback only). ARGS passes flags on, e.g. ARGS="--model BUNDLE --k 2" or ARGS="--measure 20".
+.PHONY: play chromium
+play: install
+	$(PY) -m dreamer4 play $(ARGS)
+
+# Debian's chromium for the browser test (tests/test_play_browser.py, driven over the DevTools pipe: no
+# driver, no download). Installs only when missing; where it cannot (no root, no archive) the test skips
+# and says so.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; } || \
+		echo "make chromium: could not install chromium (needs root and the Debian archive); the browser test will skip"

@@ -309,6 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_regress_parser(sub)  # `dreamer4 regress check|fps|fvd|baseline-fvd`
 
+    from dreamer4.play.cli import add_parser as add_play_parser
+
+    add_play_parser(sub)  # `dreamer4 play` (docs/play.md)
+
     from dreamer4.experiments.golden import add_parser as add_golden_parser
 
     add_golden_parser(sub)  # `dreamer4 golden train`
