@@ -19,8 +19,8 @@ base:
   - train.threads=1
 domains: [overworld, nether]
 tokenizer: [train.steps=2000]
-pretrain: [objective.shortcut=false, train.steps=8000, train.compile=true]
-finetune: [objective.shortcut=true, train.steps=1000]
+pretrain: [objective.shortcut=false, train.steps=4000, train.compile=true]
+finetune: [objective.shortcut=true, train.steps=500]
 # What play uses (K = 4 at the profile's context signal) and the MSE-optimal one-pass continuation.
 eval:
   sampled: [sampling.steps=4]
