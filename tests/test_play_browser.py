@@ -63,6 +63,12 @@ def test_play_page_in_headless_chromium(tmp_path):
             page.evaluate("document.getElementById('record').click()")
             recorded = page.wait(lambda s: s["recorded"], 10, "the recording's files")["recorded"][0]
 
+            page.evaluate("(() => { const k = document.getElementById('k'); k.value = '4';"
+                          " k.dispatchEvent(new Event('change')); })()")  # the K selector
+            page.wait(lambda s: s["k"] == 4, 10, "K = 4")
+            page.key("e")
+            assert page.wait(lambda s: s["t"] == 4, 10, "a step at K = 4")["header"]["k"] == 4
+
             seed = page.state()["seed"]
             page.key("Enter")  # reset: a new start context (next world seed)
             s = page.wait(lambda s: s["seed"] == seed + 1 and s["t"] == 0, 60, "a new start context")

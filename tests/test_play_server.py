@@ -375,3 +375,30 @@ def test_pause_step_restart_and_record_over_the_socket(server, tmp_path):
     c.send({"type": "step"})
     assert c.frame(lambda h: h["t"] == 2)["k"] == 4
     c.close()
+
+
+def test_a_step_flood_while_paused_is_bounded(server):
+    c = Client(server)
+    c.frame(lambda h: h["t"] >= 1)
+    c.send({"type": "pause", "on": True})
+    c.until(lambda k, v: k == "text" and v.get("type") == "state" and v["paused"])
+    time.sleep(0.2)
+    t0 = server.session.t
+    for _ in range(40):
+        c.send({"type": "step"})
+    refused = 0
+    while True:  # each step is taken (a frame) or refused (a one-line error; at most 10 a second are sent)
+        try:
+            m = c.recv(timeout=2.0)
+        except asyncio.TimeoutError:
+            break
+        if isinstance(m, str):
+            refused += "already pending" in json.loads(m).get("error", "")
+    taken = server.session.t - t0
+    assert refused > 0 and 1 <= taken <= 40 - refused
+    c.send({"type": "pause", "on": False})  # resuming drops pending steps: the target rate holds
+    time.sleep(0.3)
+    s0, t1 = server.stats["steps"], time.monotonic()
+    time.sleep(1.0)
+    assert server.stats["steps"] - s0 <= 30 * (time.monotonic() - t1) + 3
+    c.close()

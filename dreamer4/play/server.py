@@ -387,6 +387,8 @@ class PlayServer:
         elif msg.type == "pause":
             with self.cond:
                 self.paused = f["on"]
+                if not self.paused:
+                    self.step_pending = 0  # single steps are for a paused game; resuming drops them
                 self.cond.notify_all()
             conn.send_json({"type": "state", **self.state()})
         elif msg.type == "step":
@@ -449,7 +451,7 @@ class PlayServer:
                 conn = self.active
                 cmds = list(self.commands)
                 self.commands.clear()
-                if not cmds and self.paused and self.step_pending:
+                if not cmds and self.step_pending:
                     self.step_pending -= 1
             try:
                 if cmds:
