@@ -12,7 +12,7 @@ RESULTS ?= results
 JOBS    ?= 2
 STAMP   := .venv/.installed
 
-.PHONY: install test bench golden-model golden-seeds regress regress-baseline world-model dynamics-vs-copy table-ablations reproduce-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv departures departures-check scorecard scorecard-check
+.PHONY: install test bench golden-model golden-seeds regress regress-baseline smoke-model world-model dynamics-vs-copy table-ablations reproduce-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv departures departures-check scorecard scorecard-check
 
 install: $(STAMP)
 
@@ -30,19 +30,25 @@ test: install
 bench: install
 	$(PY) -m pytest -q benchmarks --benchmark-only
 
-# Regression gates (docs/cascade.md "Regression gates"): exit 1 when normalized FPS falls > 15% below
-# benchmarks/baselines/$(PROFILE)-fps.json, or the last cascade row's FVD rises above its seed baseline
-# results/ablations/$(PROFILE)/fvd_baseline.json; exit 2 when an input is missing (the message says which
-# command makes it).
+# Regression gates (docs/cascade.md "Regression gates"), one thread, fp32:
+# - quality: the bundle checkpoints/$(PROFILE)/ continues the committed holdout windows
+#   (benchmarks/baselines/quality-frames.npz) with fixed seeds; PSNR/SSIM per window and step, FVD, KVD vs
+#   benchmarks/baselines/quality-$(PROFILE).json — fails on any change beyond the float noise stored there;
+# - fps: normalized interactive FPS vs benchmarks/baselines/$(PROFILE)-fps-<machine class>.json (-15%).
+# Exit 1 on a regression, 2 when an input is missing or stale (the message names the command that makes it).
 regress: install
 	$(PY) -m dreamer4 regress check --profile $(PROFILE)
 
-# Refreshes the FPS baseline only (seconds). The FVD baseline trains one model per seed:
-# `dreamer4 regress baseline-fvd --profile $(PROFILE) --seeds 0 1 2`.
+# Stores both gates' values on this machine (its machine class): after a change that alters the profile's
+# model, the bundle, the frames or the generated frames on purpose (then `dreamer4 compare` shows the effect).
+# ~10 min at small (the quality values are measured three times: nominal + two weight perturbations).
 regress-baseline: install
-	mkdir -p benchmarks/baselines
-	DREAMER4_BENCH_PROFILE=$(PROFILE) $(PY) -m pytest -q benchmarks/test_bench_regress.py \
-		--benchmark-only --benchmark-json benchmarks/baselines/$(PROFILE)-fps.json
+	$(PY) -m dreamer4 regress baseline --profile $(PROFILE)
+
+# The smoke gate's fixture checkpoints/smoke/ (~2 min, deterministic on one machine class), then its values.
+smoke-model: install
+	$(PY) -m dreamer4 regress make-smoke-model
+	$(PY) -m dreamer4 regress baseline --profile smoke --only quality
 
 # One world model end to end (docs/dynamics.md): data, tokenizer, latents, dynamics, then the
 # holdout checks (continuations vs copy-last-frame, long rollouts) → results/dynamics/$(PROFILE)/.

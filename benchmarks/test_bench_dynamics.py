@@ -1,13 +1,15 @@
-"""Dynamics speed benchmarks (pytest-benchmark): interactive frames, train steps, and the speed
-ratios the design asks for, all measured in this process (DESIGN §8: compare ratios, not absolutes).
+"""Dynamics speed benchmarks (pytest-benchmark): the speed ratios the design asks for, all measured in
+this process (DESIGN §8: compare ratios, not absolutes). Absolute interactive FPS is gated by
+`make regress` (benchmarks/test_bench_regress.py), not here.
 
 Run: `make bench` (or `.venv/bin/python -m pytest -q benchmarks/test_bench_dynamics.py --benchmark-only`).
 Profile: `DREAMER4_BENCH_PROFILE` (default `small`). Threads: `DREAMER4_BENCH_THREADS` (default 1,
 which is more stable than 2 on a shared 2-core machine).
 
-Goals checked here (dynamics only — the tokenizer decoder's cost is reported, not asserted):
+Goals checked here (dynamics only; the tokenizer decoder's share is asserted in test_bench_tokenizer.py):
 - FPS(K=4) / FPS(K=64) ≥ 10 without decode; the decode-included ratio is in `extra_info`.
 - the KV cache ≥ 3× faster per frame than recomputing a 32-frame window.
+- `train.precision: auto` no slower than fp32.
 """
 
 import os
@@ -38,40 +40,6 @@ def setup():
     model = DynamicsModel.from_config(cfg).eval()
     decoder = StreamDecoder(Tokenizer(cfg.tokenizer).eval())
     return cfg, model, decoder
-
-
-def _frame_bench(benchmark, setup, steps, decode=True):
-    cfg, model, decoder = setup
-    sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=decoder, steps=steps)
-    g = torch.Generator().manual_seed(0)
-    sampler.reset(1, generator=g)
-    for _ in range(model.context):  # fill the window: steady state of the sliding cache
-        sampler.step(0, g)
-
-    def frame():
-        z = sampler.step(3, g)
-        if decode:
-            decoder(z)
-
-    benchmark.pedantic(frame, rounds=8 if steps <= 4 else 3, warmup_rounds=1, iterations=1)
-    benchmark.extra_info.update(profile=PROFILE, steps=steps, decode=decode, threads=THREADS,
-                                params=model.num_params())
-
-
-@pytest.mark.parametrize("steps", [4, 64])
-def test_interactive_frame(benchmark, setup, steps):
-    """One interactive frame at batch 1: K passes + cache write + decode to pixels."""
-    _frame_bench(benchmark, setup, steps)
-
-
-def test_train_step(benchmark, setup):
-    """One optimizer step of the dynamics objective at the profile's batch."""
-    cfg = setup[0]
-    step = dynamics_train_step(cfg)
-    step()
-    benchmark.pedantic(step, rounds=3, warmup_rounds=1, iterations=1)
-    benchmark.extra_info.update(profile=PROFILE, batch=[cfg.loader.batch_size, cfg.loader.seq_len],
-                                precision=cfg.train.precision, threads=THREADS)
 
 
 def test_fps_ratio_k4_vs_k64(benchmark, setup):

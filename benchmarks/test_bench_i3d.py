@@ -2,7 +2,8 @@
 
 FVD dominates the evaluation cost of the cascade (13 rows × N clips), so this measures the
 extractor as the FVD code runs it (`I3DFeatures`: preprocess 64×64 uint8 → 224, network, logits):
-fp32 and bf16, eager at batch 1/4/8, and `torch.compile` (inductor, frozen weights) at batch 4.
+fp32 and bf16, eager at batch 1/4/8, and `torch.compile` (inductor, frozen weights) at batch 4,
+interleaved in one test; it asserts the FVD protocol's choice (compiled fp32 beats eager fp32).
 Compilation happens in the untimed warm-up round; rounds are few because a batch-8 fp32 round
 takes ~20 s on 2 cores.
 
@@ -46,24 +47,6 @@ def _extractor(precision: Precision, batch: int, compile: bool) -> I3DFeatures:
     return _EXTRACTORS[key]
 
 
-CASES = [(p, b, False) for p in Precision for b in (1, 4, 8)] + [(p, 4, True) for p in Precision]
-
-
-@pytest.mark.parametrize("precision,batch,compiled", CASES,
-                         ids=[f"{p.value}-b{b}{'-compiled' if c else ''}" for p, b, c in CASES])
-def test_i3d_clips_per_second(benchmark, precision, batch, compiled):
-    ext = _extractor(precision, batch, compiled)
-    clips = _clips(batch, 0)
-    t0 = time.perf_counter()
-    ext(clips)  # warm-up (and compilation) outside the timed rounds
-    warmup_s = time.perf_counter() - t0
-    feats = benchmark.pedantic(ext, args=(clips,), rounds=2, iterations=1)
-    assert feats.shape == (batch, 400) and np.isfinite(feats).all()
-    benchmark.extra_info.update(clips=batch, precision=precision.value, compiled=compiled,
-                                threads=torch.get_num_threads(), warmup_s=warmup_s,
-                                load_avg_1min=os.getloadavg()[0])
-
-
 def test_speed_table_same_process(benchmark):
     """fp32 vs bf16 (eager, batch 1/4/8; compiled, batch 4), rounds interleaved so that load drift on
     a shared machine hits both precisions alike; records results/metrics/i3d_speed.json."""
@@ -94,7 +77,10 @@ def test_speed_table_same_process(benchmark):
            "threads": torch.get_num_threads(), "torch": torch.__version__, "cpu": cpu_model(),
            "date": time.strftime("%Y-%m-%d")}
     atomic_write_json(os.path.join(os.path.dirname(__file__), "..", "results", "metrics", "i3d_speed.json"), out)
-    assert all(r["clips_per_s"] > 0 for r in rows)
+    speed = {(r["precision"], r["batch"], r["compiled"]): r["clips_per_s"] for r in rows}
+    # Goal: the FVD protocol's choice (`measure.PROTOCOLS`: fp32, `i3d_compile=True` at small and up) is the
+    # faster one — compiled fp32 at batch 4 beats eager fp32 at batch 4 in this run (measured 1.47×).
+    assert speed[("fp32", 4, True)] > speed[("fp32", 4, False)], rows
 
 
 def _crafter_clips(n: int, seed: int) -> np.ndarray:

@@ -1,27 +1,32 @@
-"""The FPS regression gate's measurement as a pytest-benchmark: its `--benchmark-json` output is the
-committed baseline `benchmarks/baselines/<profile>-fps.json` that `dreamer4 regress fps` reads
-(`dreamer4.experiments.fps`, gated by `dreamer4.experiments.regress`; docs/cascade.md "Regression gates").
+"""The FPS regression gate as a benchmark: normalized interactive FPS of the profile's model (batch 1,
+K = 4, KV cache, decode; `dreamer4.experiments.fps`) must stay within the gate's tolerance of the stored
+baseline of this machine class, `benchmarks/baselines/<profile>-fps-<machine class>.json`
+(`dreamer4.experiments.regress`; docs/cascade.md "Regression gates"). Skipped on a machine class without
+a baseline (normalized FPS is not comparable across CPU kinds).
 
-Refresh: `make regress-baseline PROFILE=small`, i.e.
-`DREAMER4_BENCH_PROFILE=small .venv/bin/python -m pytest -q benchmarks/test_bench_regress.py --benchmark-only
---benchmark-json benchmarks/baselines/small-fps.json`. Threads: `DREAMER4_BENCH_THREADS` (default 1, as
-`dreamer4 regress fps --threads`; a baseline is compared only at its own thread count).
-
-The gated number is `extra_info["fps_normalized"]` (interactive FPS at K=4 with decode × the seconds of
-a fixed reference workload timed interleaved with it: frames per reference unit); the benchmark's own
-timing stats are of the whole measurement (one round) and are not gated.
+Refresh the baseline (and the quality gate's stored values): `make regress-baseline PROFILE=small`.
+Profile: `DREAMER4_BENCH_PROFILE` (default small); threads: `DREAMER4_BENCH_THREADS` (default 1).
 """
 
 import os
 
-from dreamer4.experiments.fps import measure_fps
+import pytest
+
+from dreamer4.experiments import regress as R
+from dreamer4.experiments.fps import machine_class, measure_fps
 
 PROFILE = os.environ.get("DREAMER4_BENCH_PROFILE", "small")
 THREADS = int(os.environ.get("DREAMER4_BENCH_THREADS", "1"))
 
 
-def test_fps_normalized(benchmark):
+def test_fps_within_the_gate_of_its_baseline(benchmark):
+    path = R.fps_baseline_path(PROFILE)
+    if not path.is_file():
+        pytest.skip(f"no FPS baseline for machine class {machine_class()} ({path.name}): "
+                    f"{R.fps_baseline_command(PROFILE)}")
+    baseline = R.read_fps_baseline(path)
     out = {}
     benchmark.pedantic(lambda: out.update(measure_fps(PROFILE, threads=THREADS)), rounds=1, iterations=1)
     benchmark.extra_info.update(out)
-    assert out["fps_normalized"] > 0 and out["fps"] > 0
+    gate = R.judge_fps(out, baseline)
+    assert gate.status == "pass", gate.message

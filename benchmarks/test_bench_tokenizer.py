@@ -1,38 +1,39 @@
-"""Tokenizer speed benchmarks (pytest-benchmark): encode+decode frames/s, batched and streaming,
-and training throughput (tokens/s, achieved FLOP/s) against this machine's measured matmul peak.
+"""Tokenizer speed benchmarks (pytest-benchmark), each asserting the goal it exists for:
+
+- `test_decode_is_a_minor_share_of_an_interactive_frame`: streaming decode at batch 1 (`decode_step`
+  with the KV cache, steady state of a full window) takes at most `DECODE_SHARE` of an interactive
+  frame of the profile (dynamics K passes + cache write + that decode, `interactive_fps`), both timed
+  in this test: the decoder must not be what limits play (measured 16% at small on an AMX Xeon:
+  3.8 ms of 23 ms, docs/tokenizer.md "Speed").
+- `test_bf16_is_no_slower_where_native`: batched encode + decode under bf16 autocast is no slower than
+  fp32 where bf16 runs natively (AMX / AVX-512 BF16; skipped elsewhere, where `precision: auto` is fp32).
 
 Run: `make bench` (or `.venv/bin/python -m pytest -q benchmarks/test_bench_tokenizer.py --benchmark-only`).
-Profile: `DREAMER4_BENCH_PROFILE` (default `small`). Threads: `DREAMER4_BENCH_THREADS` (default 1: on a shared 2-core machine one thread is faster and
-steadier than two, whose OpenMP barriers stall whenever a core is taken).
-
-- `batched`: encode+decode of (16 clips × seq_len frames) in one pass, fp32 and bf16 autocast.
-- `streaming`: batch 1, frame after frame with the KV caches (`encode_step` + `decode_step`) in
-  the steady state of a full window — the per-frame cost inside interactive generation is the
-  `decode_step` part alone, reported separately.
-- `train`: one optimizer step of `tokenizer.batch_size × seq_len` frames (MSE + LPIPS, MAE), fp32
-  and bf16 autocast; `extra_info` holds tokens/s, achieved FLOP/s (3× the forward FLOPs of
-  `Tokenizer.flops_per_frame`, LPIPS not counted) and the ratio to the measured peak of a
-  (4096 × D) · (D × 4·D) matmul at the model width, in the same precision, in this process.
-
-Numbers on a shared machine are noisy: compare ratios measured in the same run (DESIGN §8).
+Profile: `DREAMER4_BENCH_PROFILE` (default `small`). Threads: `DREAMER4_BENCH_THREADS` (default 1: on a
+shared 2-core machine one thread is faster and steadier than two).
 """
 
 from __future__ import annotations
 
 import os
+import statistics
 import time
 
 import pytest
 import torch
 
 from dreamer4.config import load_config
-from dreamer4.metrics.perceptual import LPIPS
+from dreamer4.dynamics import DynamicsModel
+from dreamer4.metrics.speed import interactive_fps
+from dreamer4.sampling import InteractiveSampler, StreamDecoder
 from dreamer4.tokenizer import Tokenizer
-from dreamer4.train.loop import RunningRMS, autocast, make_optimizer, weighted_sum
+from dreamer4.train.loop import autocast
+from dreamer4.train.precision import bf16_native
 
 PROFILE = os.environ.get("DREAMER4_BENCH_PROFILE", "small")
 THREADS = int(os.environ.get("DREAMER4_BENCH_THREADS", "1"))
 CPU = torch.device("cpu")
+DECODE_SHARE = 0.35
 
 
 @pytest.fixture(scope="module")
@@ -40,22 +41,7 @@ def setup():
     torch.set_num_threads(THREADS)
     cfg = load_config(PROFILE)
     torch.manual_seed(0)
-    return cfg, Tokenizer(cfg.tokenizer)
-
-
-def matmul_peak(width: int, precision: str, seconds: float = 1.0) -> float:
-    """Best FLOP/s of a (4096, D) @ (D, 4D) matmul at the model width (what the MLPs do)."""
-    a, b = torch.randn(4096, width), torch.randn(width, 4 * width)
-    best = 0.0
-    with torch.no_grad(), autocast(precision, CPU):
-        for _ in range(3):
-            a @ b
-        end = time.perf_counter() + seconds
-        while time.perf_counter() < end:
-            t = time.perf_counter()
-            a @ b
-            best = max(best, 2 * 4096 * width * 4 * width / (time.perf_counter() - t))
-    return best
+    return cfg, Tokenizer(cfg.tokenizer).eval()
 
 
 def _frames(B, T, H, W, seed=0):
@@ -63,72 +49,45 @@ def _frames(B, T, H, W, seed=0):
     return torch.randint(0, 256, (B, T, H, W, 3), dtype=torch.uint8, generator=g)
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_encode_decode_batched(benchmark, setup, precision):
+def test_decode_is_a_minor_share_of_an_interactive_frame(benchmark, setup):
     cfg, tok = setup
-    tok.eval()
-    B, T = 16, cfg.tokenizer.seq_len
-    x = _frames(B, T, tok.height, tok.width)
+    C = cfg.tokenizer.decoder.context
+    x = _frames(1, 1, tok.height, tok.width)
+    cache = tok.init_cache(1)
+    with torch.no_grad():
+        z = tok.encode(x)[:, 0]
+        for _ in range(C):  # fill the window: steady state of the sliding cache
+            tok.decode_step(z, cache)
+    benchmark.pedantic(lambda: tok.decode_step(z, cache), rounds=20, warmup_rounds=2, iterations=1)
+    decode_s = benchmark.stats.stats.median
+    model = DynamicsModel.from_config(cfg).eval()
+    sampler = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=StreamDecoder(tok))
+    frame_s = statistics.median(1.0 / interactive_fps(sampler, frames=8, seed=r)["fps"] for r in range(3))
+    share = decode_s / frame_s
+    benchmark.extra_info.update(profile=PROFILE, threads=THREADS, decode_ms=1e3 * decode_s,
+                                frame_ms=1e3 * frame_s, share=share, steps=sampler.steps)
+    assert share <= DECODE_SHARE, f"decode takes {100 * share:.0f}% of an interactive frame " \
+                                  f"({1e3 * decode_s:.1f} of {1e3 * frame_s:.1f} ms)"
 
-    def run():
+
+def test_bf16_is_no_slower_where_native(benchmark, setup):
+    if not bf16_native(CPU):
+        pytest.skip("bf16 is emulated on this CPU (precision auto resolves to fp32 here)")
+    cfg, tok = setup
+    x = _frames(16, cfg.tokenizer.seq_len, tok.height, tok.width)
+
+    def run(precision):
         with torch.no_grad(), autocast(precision, CPU):
             tok.decode(tok.encode(x))
 
-    benchmark.pedantic(run, rounds=5, warmup_rounds=1, iterations=1)
-    fps = B * T / benchmark.stats.stats.median
-    benchmark.extra_info.update(profile=PROFILE, threads=THREADS, precision=precision, frames=B * T,
-                                frames_per_s=fps, params=tok.num_params())
-
-
-@pytest.mark.parametrize("part", ["encode+decode", "decode"])
-def test_streaming_frame_by_frame(benchmark, setup, part):
-    cfg, tok = setup
-    tok.eval()
-    C = cfg.tokenizer.decoder.context
-    x = _frames(1, C + 8, tok.height, tok.width)
-    cache = tok.init_cache(1)
-    with torch.no_grad():
-        z = tok.encode(x[:, :1])[:, 0]
-        for t in range(C):  # fill the window: steady state of the sliding caches
-            tok.decode_step(tok.encode_step(x[:, t], cache), cache)
-    state = {"t": C}
-
-    def frame():
-        t = state["t"] % x.shape[1]
-        state["t"] += 1
-        zt = tok.encode_step(x[:, t], cache) if part == "encode+decode" else z
-        tok.decode_step(zt, cache)
-
-    benchmark.pedantic(frame, rounds=20, warmup_rounds=2, iterations=1)
-    benchmark.extra_info.update(profile=PROFILE, threads=THREADS, precision="fp32", part=part,
-                                frames_per_s=1.0 / benchmark.stats.stats.median)
-
-
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_train_step_throughput(benchmark, setup, precision):
-    cfg, tok = setup
-    tok.train()
-    tc = cfg.tokenizer
-    perceptual = LPIPS(tc.lpips_backbone) if tc.lpips_weight > 0 else None
-    scales = {"mse": 1.0, **({"lpips": tc.lpips_weight} if perceptual is not None else {})}
-    norm = RunningRMS(tuple(scales))
-    opt = make_optimizer(tok, cfg.optim)
-    x = _frames(tc.batch_size, tc.seq_len, tok.height, tok.width)
-
-    def step():
-        with autocast(precision, CPU):
-            loss = weighted_sum(norm(tok.loss(x, perceptual)), scales)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(tok.parameters(), cfg.optim.grad_clip)
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-
-    benchmark.pedantic(step, rounds=5, warmup_rounds=1, iterations=1)
-    sec = benchmark.stats.stats.median
-    frames = tc.batch_size * tc.seq_len
-    flops = 3 * tok.flops_per_frame(tc.seq_len) * frames / sec
-    peak = matmul_peak(tc.encoder.width, precision)
-    benchmark.extra_info.update(
-        profile=PROFILE, threads=THREADS, precision=precision, step_s=sec, frames_per_s=frames / sec,
-        tokens_per_s=frames * sum(tok.tokens_per_frame) / sec, achieved_flops=flops, matmul_peak_flops=peak,
-        fraction_of_peak=flops / peak, lpips=perceptual is not None)
+    seconds = {}
+    for precision in ("fp32", "bf16", "fp32", "bf16"):  # interleaved: load drift hits both
+        run(precision)
+        t0 = time.perf_counter()
+        run(precision)
+        seconds.setdefault(precision, []).append(time.perf_counter() - t0)
+    best = {k: min(v) for k, v in seconds.items()}
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)
+    benchmark.extra_info.update(profile=PROFILE, threads=THREADS, seconds=best,
+                                frames_per_s={k: x.shape[0] * x.shape[1] / v for k, v in best.items()})
+    assert best["bf16"] <= 1.1 * best["fp32"], best

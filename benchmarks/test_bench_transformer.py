@@ -1,19 +1,22 @@
-"""Benchmarks of the block-causal transformer (`dreamer4.nn`): training throughput and streaming.
+"""Benchmarks of the block-causal transformer (`dreamer4.nn`), each asserting the goal it exists for:
 
-- `test_train_step`: forward + backward tokens/s of a small tokenizer-like config (width 192,
-  depth 4, 4 heads, 64 patch tokens on an 8×8 grid + 32 latents, B=2, T=8, C=16), for dense
-  attention in every layer vs time-only attention every 4th layer, soft cap on/off, fp32 vs
-  bf16 autocast.
-- `test_stream_step`: one generated frame at context C=32 (batch 1, 22 tokens per frame:
-  action, shortcut, 4 registers, 16 spatial), reading a KV cache that holds 31 frames vs
-  recomputing the whole 32-frame window without a cache.
+- `test_time_layers_train_faster_than_dense`: forward + backward of a small tokenizer-like config
+  (width 192, depth 4, 4 heads, 64 patch tokens on an 8×8 grid + 32 latents, B=2, T=8, C=16): long
+  context only every 4th layer (`time4`) must train ≥ 1.25× faster than dense attention in every
+  layer — the efficiency the cascade row "time-factorized long context" is there for (measured 1.9×
+  fp32 on an AMX Xeon, docs/transformer.md).
+- `test_stream_step`: one generated frame at context C=32 (batch 1, 22 tokens per frame: action,
+  shortcut, 4 registers, 16 spatial), reading a KV cache that holds 31 frames must be ≥ 3× faster
+  than recomputing the whole 32-frame window without a cache.
 
 Run: `make bench` or `.venv/bin/python -m pytest benchmarks/test_bench_transformer.py --benchmark-only`.
-Each result's `extra_info` carries tokens/s, FLOPs per token, achieved GFLOP/s and the thread
-count. Compare rows as ratios within one run: the CPU is shared.
+`extra_info` carries tokens/s or ms per pass, achieved GFLOP/s and the thread count. Both sides of
+each ratio are timed in the same test (the CPU is shared).
 """
 
 from __future__ import annotations
+
+import time
 
 import pytest
 import torch
@@ -30,61 +33,61 @@ def _model(mode, softcap, context, kv_heads=4):
                        context=context)
 
 
-def _autocast(precision):
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+def _best(fn, rounds: int) -> float:
+    fn()  # warm-up
+    best = float("inf")
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
-@pytest.mark.parametrize("mode,softcap,precision", [
-    ("dense", 50.0, "fp32"), ("dense", 50.0, "bf16"), ("dense", None, "bf16"),
-    ("time4", 50.0, "fp32"), ("time4", 50.0, "bf16"), ("time4", None, "bf16"),
-])
-def test_train_step(benchmark, mode, softcap, precision):
+def test_time_layers_train_faster_than_dense(benchmark):
     layout = TokenLayout([Group("patches", 64, (8, 8)), Group("latents", 32)],
                          {"patches": ["patches"], "latents": ["patches", "latents"]})
     B, T = 2, 8
-    model = _model(mode, softcap, context=16).train()
-    x = torch.randn(B, T, layout.size, model.width)
+    x = torch.randn(B, T, layout.size, 192)
+    seconds, flops = {}, {}
+    for mode in MODES:
+        model = _model(mode, 50.0, context=16).train()
 
-    def step():
-        with _autocast(precision):
-            y = model(x, layout)
-        y.float().square().mean().backward()
+        def step():
+            model(x, layout).float().square().mean().backward()
 
-    benchmark.pedantic(step, rounds=5, warmup_rounds=1)
-    seconds = benchmark.stats.stats.min  # best round: the least disturbed by other load
-    tokens = B * T * layout.size
-    flops = 3 * model.flops_per_token(layout.size, T) * tokens  # fwd + bwd ≈ 3 × fwd
-    benchmark.extra_info.update(tokens_per_s=tokens / seconds, gflops_per_s=flops / seconds / 1e9,
-                                flops_per_token_fwd=model.flops_per_token(layout.size, T),
-                                params=model.num_params(), threads=torch.get_num_threads())
+        seconds[mode] = _best(step, rounds=4)  # best round: the least disturbed by other load
+        flops[mode] = 3 * model.flops_per_token(layout.size, T) * B * T * layout.size
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)
+    ratio = seconds["dense"] / seconds["time4"]
+    benchmark.extra_info.update(step_s=seconds, gflops_per_s={m: flops[m] / seconds[m] / 1e9 for m in MODES},
+                                tokens_per_s={m: B * T * layout.size / seconds[m] for m in MODES},
+                                speedup=ratio, threads=torch.get_num_threads())
+    assert ratio >= 1.25, f"time-every-4 trains only {ratio:.2f}× faster than dense: {seconds}"
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-@pytest.mark.parametrize("method", ["cache", "recompute"])
 @pytest.mark.parametrize("mode", ["dense", "time4"])
-def test_stream_step(benchmark, mode, method, precision):
+def test_stream_step(benchmark, mode):
     C = 32
     layout = TokenLayout([("actions", 1), ("shortcut", 1), ("registers", 4), ("spatial", 16)])
     model = _model(mode, 50.0, context=C, kv_heads=2).eval()
     x = torch.randn(1, C, layout.size, model.width)
-    with torch.no_grad(), _autocast(precision):
-        if method == "cache":
-            cache = model.init_cache(1)
-            model(x[:, : C - 1], layout, cache=cache, write=True)  # prefill: the cache holds C − 1 frames
-            assert cache.frames == C - 1
+    with torch.no_grad():
+        cache = model.init_cache(1)
+        model(x[:, : C - 1], layout, cache=cache, write=True)  # prefill: the cache holds C − 1 frames
+        assert cache.frames == C - 1
 
-            def step():  # one pass for the newest frame (a sampler runs K of these per frame)
-                with torch.no_grad(), _autocast(precision):
-                    return model(x[:, C - 1 :], layout, cache=cache)
-        else:
+        def cached():  # one pass for the newest frame (a sampler runs K of these per frame)
+            return model(x[:, C - 1 :], layout, cache=cache)
 
-            def step():
-                with torch.no_grad(), _autocast(precision):
-                    return model(x, layout)[:, -1:]
+        def recompute():
+            return model(x, layout)[:, -1:]
 
-    benchmark.pedantic(step, rounds=20, warmup_rounds=2)
-    seconds = benchmark.stats.stats.min  # best round: the least disturbed by other load
-    flops = model.flops_per_token(layout.size) * layout.size if method == "cache" else \
-        model.flops_per_token(layout.size, C) * layout.size * C
-    benchmark.extra_info.update(ms_per_frame_pass=seconds * 1e3, gflops_per_s=flops / seconds / 1e9,
+        seconds = {"cache": _best(cached, rounds=20), "recompute": _best(recompute, rounds=5)}
+    benchmark.pedantic(lambda: None, rounds=1, iterations=1)
+    flops = {"cache": model.flops_per_token(layout.size) * layout.size,
+             "recompute": model.flops_per_token(layout.size, C) * layout.size * C}
+    benchmark.extra_info.update(ms_per_frame_pass={k: 1e3 * v for k, v in seconds.items()},
+                                gflops_per_s={k: flops[k] / seconds[k] / 1e9 for k in seconds},
                                 threads=torch.get_num_threads())
+    speedup = seconds["recompute"] / seconds["cache"]
+    assert speedup >= 3, f"cache speed-up {speedup:.1f}× < 3× at context {C} ({mode}): {seconds}"

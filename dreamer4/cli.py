@@ -307,7 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     from dreamer4.experiments.regress import add_parser as add_regress_parser
 
-    add_regress_parser(sub)  # `dreamer4 regress check|fps|fvd|baseline-fvd`
+    add_regress_parser(sub)  # `dreamer4 regress check|quality|fps|baseline|make-smoke-model|make-frames`
+
+    from dreamer4.experiments.compare import add_parser as add_compare_parser
+
+    add_compare_parser(sub)  # `dreamer4 compare A B`
 
     from dreamer4.play.cli import add_parser as add_play_parser
 

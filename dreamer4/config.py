@@ -641,6 +641,24 @@ def validate(cfg: Config) -> None:
                     f"tokenizer's frames (see dreamer4/profiles/vpt_gpu.yaml)")
     check_sampling_steps(cfg.sampling.steps, cfg.objective.k_max)
     check_context_lengths(cfg)
+    # What building the dynamics model checks (`spec show` / `check_config` build it on the meta device):
+    # rejected here too, so `config show` and every command fail on the value, with one line, up front.
+    _validate_transformer(cfg.dynamics.transformer, "dynamics.transformer")
+    check_spatial_tokens(cfg)
+
+
+def check_spatial_tokens(cfg: Config) -> None:
+    """N_z · channels must be the tokenizer's N_b · D_b values per frame (`dynamics.resolve_channels`)."""
+    d, total = cfg.dynamics, cfg.tokenizer.num_latents * cfg.tokenizer.bottleneck_dim
+    if d.spatial_tokens < 1:
+        raise ConfigError(f"dynamics.spatial_tokens={d.spatial_tokens} must be ≥ 1")
+    if d.channels is None and total % d.spatial_tokens:
+        raise ConfigError(f"dynamics.spatial_tokens={d.spatial_tokens} must divide the tokenizer's N_b·D_b = "
+                          f"{cfg.tokenizer.num_latents}·{cfg.tokenizer.bottleneck_dim} = {total} (the "
+                          f"representation is reshaped to N_z tokens)")
+    if d.channels is not None and d.spatial_tokens * d.channels != total:
+        raise ConfigError(f"dynamics.spatial_tokens·channels = {d.spatial_tokens}·{d.channels} must equal the "
+                          f"tokenizer's N_b·D_b = {total}")
 
 
 def check_sampling_steps(steps: int, k_max: int) -> None:
@@ -675,6 +693,16 @@ def _validate_transformer(t: TransformerConfig, where: str) -> None:
         raise ConfigError(f"{where}.temporal_every={t.temporal_every} must be ≥ 1")
     if t.context < 1:
         raise ConfigError(f"{where}.context={t.context} must be ≥ 1")
+    if t.temporal_every > t.depth:
+        raise ConfigError(f"{where}.temporal_every={t.temporal_every} > {where}.depth={t.depth}: no layer "
+                          f"would attend over time")
+    if t.temporal_mode == "time" and t.temporal_every < 2:
+        raise ConfigError(f"{where}.temporal_mode='time' needs temporal_every ≥ 2 (with 1 no layer would mix "
+                          f"the tokens of a frame)")
+    head_dim = t.width // t.heads
+    if head_dim % 2 or head_dim < 8:
+        raise ConfigError(f"{where}: head size width/heads = {t.width}/{t.heads} = {head_dim} must be even and "
+                          f"≥ 8 (RoPE rotates pairs over time, row and column)")
 
 
 # --------------------------------------------------------------------------- records

@@ -21,6 +21,7 @@ a world model the same way, from the shipped bundle or from runs (`from_runs`).
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,8 +30,8 @@ from typing import Any
 import torch
 import yaml
 
-from dreamer4.config import REPO_ROOT, Config, ConfigError, config_hash, merge, to_dict
-from dreamer4.io import atomic_torch_save, atomic_write_json
+from dreamer4.config import REPO_ROOT, Config, ConfigError, canonical, config_hash, merge, to_dict
+from dreamer4.io import atomic_write_bytes, atomic_write_json
 from dreamer4.train.checkpoint import CheckpointError, load_checkpoint, load_weights
 
 CHECKPOINTS = REPO_ROOT / "checkpoints"
@@ -121,7 +122,11 @@ def _load_part(bundle: Path, part: str, cfg: Config, card: dict, device) -> torc
     if digest != card.get("sha256"):
         raise WorldModelError(f"weights {str(path)!r} have sha256 {digest[:12]}…, the card says "
                               f"{str(card.get('sha256'))[:12]}… (truncated, replaced or another model)")
-    state = torch.load(path, map_location=device, weights_only=True)
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # the sha256 matched the card, so the card itself names a foreign file
+        raise WorldModelError(f"weights {str(path)!r} do not load as tensors-only torch weights "
+                              f"({type(e).__name__}); expected {part} weights of a world-model bundle") from None
     if not isinstance(state, dict) or state.get("kind") != part or "model" not in state:
         raise WorldModelError(f"weights {str(path)!r} are not {part} weights of a world-model bundle")
     module = _build(cfg, part)
@@ -144,6 +149,13 @@ def load_world_model(source: str | Path = "golden", profile: str = "small",
     if to_dict(tok_cfg.tokenizer) != to_dict(cfg.tokenizer):
         raise WorldModelError(f"bundle {str(bundle)!r}: the dynamics card's tokenizer config differs from the "
                               f"tokenizer card's (the dynamics was trained on another tokenizer)")
+    link = cards["dynamics"].get("tokenizer_sha256")
+    if link is not None and link != cards["tokenizer"].get("sha256"):
+        # Both cards can match their own weights while the pair is mixed (an export that stopped
+        # half-way, or one file copied from another bundle): the dynamics card names its tokenizer.
+        raise WorldModelError(f"bundle {str(bundle)!r}: the dynamics was trained on tokenizer weights "
+                              f"{str(link)[:12]}…, the bundle's tokenizer card says "
+                              f"{str(cards['tokenizer'].get('sha256'))[:12]}… (a mixed bundle: export it again)")
     tokenizer = _load_part(bundle, "tokenizer", tok_cfg, cards["tokenizer"], device)
     dynamics = _load_part(bundle, "dynamics", cfg, cards["dynamics"], device)
     label = f"golden:{profile}" if str(source) == "golden" else str(bundle)
@@ -190,25 +202,46 @@ def export_world_model(tokenizer_run: str | Path, dynamics_run: str | Path, out_
                        card_extra: dict[str, dict] | None = None) -> dict[str, dict]:
     """Write a bundle from two run folders: float weights only (no optimizer or RNG state), each with
     its card. `card_extra[part]` adds entries (scores, sampler settings, departures, data checksum,
-    description) to that part's card. Returns the cards."""
+    description) to that part's card. Returns the cards.
+
+    Both runs are read and checked (same tokenizer config, weights that fit the configs) before any
+    file is written, and the dynamics card records the tokenizer weights' sha256, so a bundle
+    cannot silently pair a dynamics model with a tokenizer it was not trained on."""
     from dreamer4.records import provenance
 
     out_dir = Path(out_dir)
-    cards = {}
-    for part, run in (("tokenizer", Path(tokenizer_run)), ("dynamics", Path(dynamics_run))):
-        cfg = _run_config(run)
-        ckpt = load_checkpoint(run / "checkpoints" / "last.pt")
+    runs = {"tokenizer": Path(tokenizer_run), "dynamics": Path(dynamics_run)}
+    cfgs = {part: _run_config(run) for part, run in runs.items()}
+    if to_dict(cfgs["tokenizer"].tokenizer) != to_dict(cfgs["dynamics"].tokenizer):
+        raise WorldModelError(f"dynamics run {str(runs['dynamics'])!r} was trained with another tokenizer config "
+                              f"than the tokenizer run {str(runs['tokenizer'])!r}")
+    blobs, steps = {}, {}
+    for part, run in runs.items():
+        ckpt_path = run / "checkpoints" / "last.pt"
+        if not ckpt_path.is_file():
+            raise WorldModelError(f"no checkpoint {str(ckpt_path)!r}; train the {part} first")
+        ckpt = load_checkpoint(ckpt_path)
         weights = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
-        path = atomic_torch_save(out_dir / f"{part}.pt", {"format": BUNDLE_FORMAT, "kind": part, "model": weights})
+        load_weights(_build(cfgs[part], part), weights, f"checkpoint {str(ckpt_path)!r}")
+        buf = io.BytesIO()
+        torch.save({"format": BUNDLE_FORMAT, "kind": part, "model": weights}, buf)
+        blobs[part], steps[part] = buf.getvalue(), int(ckpt["step"])
+    cards = {}
+    for part, run in runs.items():
+        path = atomic_write_bytes(out_dir / f"{part}.pt", blobs[part])
         record = _run_record(run)
         card: dict[str, Any] = {
             "format": BUNDLE_FORMAT, "kind": part,
-            "config": to_dict(cfg), "config_hash": config_hash(cfg),
-            "steps": int(ckpt["step"]), "train_time_s": record.get("train_time_s"),
+            # canonical: fields added to the config later are left out at their default, so a card
+            # reads the same on older and newer code (and its hash stays `config_hash`)
+            "config": canonical(to_dict(cfgs[part]), Config), "config_hash": config_hash(cfgs[part]),
+            "steps": steps[part], "train_time_s": record.get("train_time_s"),
             "trained": {"provenance": record.get("provenance")},
             "exported": {"provenance": provenance()},
-            "sha256": sha256_file(path), "bytes": path.stat().st_size,
+            "sha256": hashlib.sha256(blobs[part]).hexdigest(), "bytes": path.stat().st_size,
         }
+        if part == "dynamics":
+            card["tokenizer_sha256"] = cards["tokenizer"]["sha256"]
         card.update((card_extra or {}).get(part, {}))
         atomic_write_json(out_dir / f"{part}.json", card)
         cards[part] = card

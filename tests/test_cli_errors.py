@@ -1,6 +1,7 @@
 """One-line CLI errors (`dreamer4.cli`): every bad input a user can hand the command line — a config
-key or value, a damaged dataset folder or episode file, a foreign or mismatched checkpoint, missing
-I3D weights, a missing input file — exits with status 2 and exactly one stderr line naming the file,
+key or value (including what building the model rejects), a damaged dataset folder or episode file, a
+foreign or mismatched checkpoint, a damaged world-model bundle, missing I3D weights, a missing input
+file — exits with status 2 and exactly one stderr line naming the file,
 key or value, without a traceback; `--debug` re-raises with the traceback; a bug keeps its traceback.
 
 Runs in-process on the smoke profile with tiny synthetic datasets and untrained checkpoints (seconds);
@@ -45,6 +46,10 @@ def one_line_error(argv, capsys) -> str:
     (["sampling.steps=5"], "K=5 must divide objective.k_max=64"),  # accepted before validate checked it
     (["loader.long_seq_len=4"], "loader.long_seq_len=4 must exceed the dynamics context"),  # smoke: C = 4
     (["sampling.eval_context=4"], "sampling.eval_context=4 must be ≤ C − 1 = 3"),
+    # what building the dynamics model rejects (`spec show` did; `config show` accepted them)
+    (["dynamics.spatial_tokens=7"], "dynamics.spatial_tokens=7 must divide the tokenizer's N_b·D_b = 8·8 = 64"),
+    (["dynamics.transformer.heads=3"], "dynamics.transformer.heads=3 must divide dynamics.transformer.width=32"),
+    (["dynamics.transformer.temporal_every=3"], "temporal_every=3 > dynamics.transformer.depth=2"),
     (["--config", "no/such/overlay.yaml"], "no/such/overlay.yaml"),
     (["seed"], "override 'seed' must look like key.sub=value"),
 ])
@@ -206,6 +211,49 @@ def test_bad_command_line_value(tokenizer_run, tmp_path, capsys):
     args = _eval_dynamics(tokenizer_run, tmp_path / "dynamics")
     args[args.index("--context") + 1] = 8  # smoke: C − 1 = 3
     assert "context=8 must be ≤ dynamics.transformer.context − 1 = 3" in one_line_error(args, capsys)
+
+
+# --------------------------------------------------------------------------- world-model bundles
+
+
+def _bundle(tmp_path) -> Path:
+    import shutil
+
+    from dreamer4.experiments.quality import bundle_dir
+
+    out = tmp_path / "bundle"
+    shutil.copytree(bundle_dir(PROFILE), out)
+    return out
+
+
+def _cut_weights(b):
+    (b / "dynamics.pt").write_bytes((b / "dynamics.pt").read_bytes()[:500])
+    return "dynamics.pt", "have sha256"
+
+
+def _edited_card(b):
+    card = json.loads((b / "tokenizer.json").read_text())
+    card["config"]["tokenizer"]["patch"] = 8
+    (b / "tokenizer.json").write_text(json.dumps(card))
+    return "tokenizer.json", "edited card or other code version"
+
+
+def _no_card(b):
+    (b / "dynamics.json").unlink()
+    return "dynamics.json", "no card"
+
+
+@pytest.mark.parametrize("damage", [_cut_weights, _edited_card, _no_card])
+def test_bad_world_model_bundle(damage, tmp_path, capsys):
+    bundle = _bundle(tmp_path)
+    file, named = damage(bundle)
+    line = one_line_error(["compare", "golden", bundle, "--profile", PROFILE, "--no-fps"], capsys)
+    assert line.startswith("dreamer4: checkpoint error: ") and file in line and named in line
+
+
+def test_missing_compare_model(tmp_path, capsys):
+    line = one_line_error(["compare", "golden", tmp_path / "nowhere", "--profile", PROFILE], capsys)
+    assert line.startswith("dreamer4: file not found: ") and "nowhere" in line
 
 
 # --------------------------------------------------------------------------- I3D weights

@@ -1,91 +1,53 @@
-"""Regression gates (`make regress`, `dreamer4 regress ...`): fail when interactive FPS falls, or the
-final cascade row's FVD rises, beyond a stated tolerance against committed baselines.
+"""Regression gates (`make regress`, `dreamer4 regress ...`): fail when the shipped model's generations
+change beyond float noise, or interactive FPS falls beyond a stated tolerance (docs/cascade.md
+"Regression gates").
 
-- **fps** — the profile's final model generating at batch 1, K = 4, KV cache, each frame decoded,
-  as frames per unit of a fixed plain-torch reference workload timed interleaved with it (normalized
-  FPS: the measurement is `dreamer4.experiments.fps`, its module docstring says why). Baseline: `benchmarks/baselines/<profile>-fps.json`, the `--benchmark-json` output of
-  `benchmarks/test_bench_regress.py` (`make regress-baseline`); the number is in its `extra_info`.
-  Gate: fail when normalized FPS < (1 − FPS_TOLERANCE) × baseline.
-- **fvd** — the current result of the spec's final row (`results/ablations/<profile>/nz256.json`, current
-  = same config hash and spec version, `cascade.staleness`) against
-  `results/ablations/<profile>/fvd_baseline.json`: that row's FVD measured with `seed=k` for k in ≥ 3
-  seeds (`baseline_fvd`, `dreamer4 regress baseline-fvd`), their mean and sample std. Gate: fail when
-  FVD > mean + max(FVD_K · std, FVD_FLOOR · mean). The floor keeps a lucky low-spread baseline from
-  failing on noise; 2σ keeps a one-sided false alarm near 2% if the seed spread is roughly normal.
+- **quality** — the bundle `checkpoints/<profile>/` generates continuations of the committed holdout
+  windows with fixed seeds in fp32 (`dreamer4.experiments.quality`); PSNR / SSIM (mean and per window
+  and step), FVD and KVD against `benchmarks/baselines/quality-<profile>.json`. It runs the code, so it
+  sees regressions in the tokenizer, the sampler, the KV cache and the metrics. Gate: fail when any value
+  moves by more than its tolerance (`NOISE_FACTOR` × the float noise measured at refresh, per machine
+  class) — in either direction: on a fixed model with fixed seeds a change is a change of the code's
+  behaviour; a wanted one is shown with `dreamer4 compare` and then stored with `make regress-baseline`.
+  On the machine class that stored the values the frames are also compared bit for bit (reported).
+- **fps** — the profile's model generating at batch 1, K = 4, KV cache, each frame decoded, as frames per
+  unit of a fixed plain-torch reference workload timed interleaved with it (`dreamer4.experiments.fps`).
+  Baseline: `benchmarks/baselines/<profile>-fps-<machine class>.json` (`write_fps_baseline`): the ratio is
+  not portable between CPU kinds, so a machine class without a baseline is refused, naming the command
+  that makes one. Gate: fail when normalized FPS < (1 − FPS_TOLERANCE) × baseline.
 
-Choices (why):
-- The per-seed runs reuse the cascade: `run_cascade` on the one row with a `seed=k` override, each
-  seed in its own results root (`results/ablations/<profile>/seeds/seed<k>/`) and work folder
-  (`runs/<profile>/regress/seed<k>/`), so the row's main result is never touched and a rerun skips
-  the seeds already measured. By default the shared stages (data, tokenizer, BC policy, FVD
-  reference) keep the profile's seed and are the main cascade's own (`runs/<profile>/shared`,
-  trained there if missing): the spread is that of what one row's measure adds (dynamics init,
-  training noise and batch timing under the time budget, generation draws), which is what a rerun of
-  the row after a code change resamples. `reseed_shared=True` reseeds them too (each seed trains its
-  own tokenizer: about 30 more minutes per seed at `small`).
-- A baseline made for other inputs (profile model config, K, threads, reference workload; the row's
-  config hash, spec version, FVD N or extractor) is refused as stale (exit 2) rather than compared.
-
-Exit codes: 0 pass, 1 regression, 2 missing or stale inputs (the message names the command that makes
-them). `check` runs both gates: 1 if either regressed, else 2 if either lacks inputs, else 0.
+Inputs made for other inputs (the bundle's weights, the frames, the protocol, the profile model's config,
+K, threads, the reference workload) are refused as stale rather than compared. Exit codes: 0 pass,
+1 regression, 2 missing or stale inputs (the message names the command that makes them). `check` runs
+both gates: 1 if either regressed, else 2 if either lacks inputs, else 0.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import statistics
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Iterable
+from typing import Callable, Iterable
 
-from dreamer4.config import REPO_ROOT, ConfigError
-from dreamer4.records import provenance, run_record
-from dreamer4.experiments.cascade import (
-    Measure,
-    Stage,
-    read_result,
-    result_path,
-    seed_path,
-    results_dir,
-    run_cascade,
-    spec_relpath,
-    staleness,
-)
-from dreamer4.experiments.fps import FPS_PROTOCOLS, measure_fps
-from dreamer4.experiments.resolve import resolve, select
-from dreamer4.experiments.spec import load_spec
+from dreamer4.config import REPO_ROOT
+from dreamer4.experiments import quality as Q
+from dreamer4.experiments.fps import FPS_PROTOCOLS, machine_class, measure_fps
 from dreamer4.io import atomic_write_json
 
-if TYPE_CHECKING:
-    from dreamer4.experiments.spec import ResolvedRow, Spec
-
 FPS_TOLERANCE = 0.15  # normalized FPS may fall at most 15% below its baseline
-FVD_K = 2.0  # FVD may rise at most max(FVD_K · seed std, FVD_FLOOR · seed mean) above the seed mean
-FVD_FLOOR = 0.05
-FVD_MIN_SEEDS = 3
-BASELINE_FORMAT = 1
-CASCADE = REPO_ROOT / "ablations" / "cascade.yaml"
+BASELINE_FORMAT = 2  # 2: one file per machine class, written by `write_fps_baseline`
 BASELINES = REPO_ROOT / "benchmarks" / "baselines"
 EXIT = {"pass": 0, "fail": 1, "missing": 2}
 
 
-def fps_baseline_path(profile: str) -> Path:
-    return BASELINES / f"{profile}-fps.json"
-
-
-def fvd_baseline_path(spec: Spec, profile: str, results_root: str | Path = "results") -> Path:
-    return results_dir(results_root, spec, profile) / "fvd_baseline.json"
+def fps_baseline_path(profile: str, cls: str | None = None) -> Path:
+    return BASELINES / f"{profile}-fps-{cls or machine_class()}.json"
 
 
 def fps_baseline_command(profile: str) -> str:
     return f"make regress-baseline PROFILE={profile}"
-
-
-def fvd_baseline_command(profile: str) -> str:
-    return f"dreamer4 regress baseline-fvd --profile {profile} --seeds 0 1 2"
 
 
 @dataclass(frozen=True)
@@ -111,35 +73,62 @@ def _pct(x: float) -> str:
     return f"{100 * x:+.1f}%"
 
 
+def _rel(path: Path) -> str:
+    path = Path(path)
+    return str(path.relative_to(REPO_ROOT)) if path.is_relative_to(REPO_ROOT) else str(path)
+
+
 # --------------------------------------------------------------------------- fps gate
 
-BASELINE_KEYS = ("profile", "steps", "decode", "threads", "device", "reference", "model_hash")
+BASELINE_KEYS = ("profile", "steps", "decode", "threads", "device", "reference", "model_hash", "machine_class")
 
 
 class BaselineError(ValueError):
     """A baseline file that is missing, unreadable or made for other inputs."""
 
 
+BASELINE_MEASUREMENTS = 3  # a baseline is the median of this many measurements (one spreads ±7 % at load 3–5)
+
+
+def write_fps_baseline(profile: str, path: str | Path | None = None, threads: int = 1,
+                       overrides: Iterable[str] = (), log: Callable[[str], None] = print) -> dict:
+    """Measure normalized FPS on this machine `BASELINE_MEASUREMENTS` times and write the median one as
+    its class's baseline; return the file's content."""
+    from dreamer4.records import provenance
+
+    runs = sorted((measure_fps(profile, threads, overrides) for _ in range(BASELINE_MEASUREMENTS)),
+                  key=lambda m: m["fps_normalized"])
+    m = runs[len(runs) // 2]
+    path = Path(path) if path is not None else fps_baseline_path(profile, m["machine_class"])
+    data = {"baseline_format": BASELINE_FORMAT, "gate": "fps", "measurement": m,
+            "fps_normalized_measurements": [r["fps_normalized"] for r in runs],
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "refresh": fps_baseline_command(profile),
+            "provenance": provenance()}
+    atomic_write_json(path, data)
+    log(f"fps baseline [{profile}] {m['machine_class']}: normalized FPS {m['fps_normalized']:.3f} "
+        f"(raw {m['fps']:.2f} FPS) → {_rel(path)}")
+    return data
+
+
 def read_fps_baseline(path: str | Path) -> dict:
-    """The FPS gate's entry (`extra_info` with gate "fps") of a pytest-benchmark JSON, plus its
-    `datetime` and `commit_info`."""
+    """The measurement of a baseline file (`write_fps_baseline`), plus its `created` and provenance."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
-        raise BaselineError(f"no FPS baseline at {path}") from None
+        raise BaselineError(f"no FPS baseline at {_rel(path)}") from None
     except (OSError, ValueError) as e:
-        raise BaselineError(f"FPS baseline {path} is unreadable ({e})") from None
-    for bench in data.get("benchmarks", []) if isinstance(data, dict) else []:
-        info = bench.get("extra_info", {})
-        if info.get("gate") == "fps" and isinstance(info.get("fps_normalized"), (int, float)):
-            return {**info, "datetime": data.get("datetime"), "commit_info": data.get("commit_info", {})}
-    raise BaselineError(f"FPS baseline {path} holds no FPS-gate benchmark (a pytest-benchmark JSON of "
-                        f"benchmarks/test_bench_regress.py)")
+        raise BaselineError(f"FPS baseline {_rel(path)} is unreadable ({e})") from None
+    m = data.get("measurement") if isinstance(data, dict) else None
+    if data.get("baseline_format") != BASELINE_FORMAT or not isinstance(m, dict) \
+            or not isinstance(m.get("fps_normalized"), (int, float)):
+        raise BaselineError(f"FPS baseline {_rel(path)} is not of baseline format {BASELINE_FORMAT} "
+                            f"(written by {fps_baseline_command('<profile>')})")
+    return {**m, "created": data.get("created"), "provenance": data.get("provenance", {})}
 
 
 def judge_fps(measured: dict, baseline: dict, tolerance: float = FPS_TOLERANCE) -> Gate:
-    """Compare a `measure_fps` result with a baseline entry (`read_fps_baseline`)."""
+    """Compare a `measure_fps` result with a baseline (`read_fps_baseline`)."""
     profile = measured["profile"]
     where = f"fps gate [{profile}]"
     differ = [f"{k} {baseline.get(k)!r} → {measured.get(k)!r}" for k in BASELINE_KEYS
@@ -154,7 +143,7 @@ def judge_fps(measured: dict, baseline: dict, tolerance: float = FPS_TOLERANCE) 
               f"tolerance -{100 * tolerance:.0f}%); raw FPS {measured['fps']:.2f} (baseline {baseline['fps']:.2f}), "
               f"reference unit {1e3 * measured['reference_s']:.2f} ms "
               f"(baseline {1e3 * baseline['reference_s']:.2f} ms); "
-              f"K={measured['steps']}, decode, {measured['threads']} thread(s), {measured['device']}")
+              f"K={measured['steps']}, decode, {measured['threads']} thread(s), {measured['machine_class']}")
     if not ok:
         return Gate("fps", "fail", f"{where}: REGRESSION — {detail}")
     note = "" if change <= tolerance else f" (faster than the baseline by more than {100 * tolerance:.0f}%: " \
@@ -164,168 +153,123 @@ def judge_fps(measured: dict, baseline: dict, tolerance: float = FPS_TOLERANCE) 
 
 def fps_gate(profile: str, baseline_path: str | Path | None = None, threads: int = 1, overrides: Iterable[str] = (),
              log: Callable[[str], None] = print) -> Gate:
+    where = f"fps gate [{profile}]"
     if profile not in FPS_PROTOCOLS:
-        return Gate("fps", "missing", f"fps gate [{profile}]: not measurable at this profile (the gate runs at "
+        return Gate("fps", "missing", f"{where}: not measurable at this profile (the gate runs at "
                                       f"{', '.join(FPS_PROTOCOLS)})")
-    path = Path(baseline_path) if baseline_path is not None else fps_baseline_path(profile)
+    cls = machine_class()
+    path = Path(baseline_path) if baseline_path is not None else fps_baseline_path(profile, cls)
+    if baseline_path is None and not path.is_file():
+        known = sorted(p.name[len(f"{profile}-fps-"):-5] for p in BASELINES.glob(f"{profile}-fps-*.json"))
+        return Gate("fps", "missing", f"{where}: no FPS baseline for this machine class {cls} "
+                                      f"(baselines exist for: {', '.join(known) or 'none'}); normalized FPS is not "
+                                      f"comparable across CPU kinds — make one here: {fps_baseline_command(profile)}")
     try:
         baseline = read_fps_baseline(path)
     except BaselineError as e:
-        return Gate("fps", "missing", f"fps gate [{profile}]: {e}; make it with: {fps_baseline_command(profile)}")
-    log(f"fps gate [{profile}]: measuring (baseline {spec_relpath(path)}, {baseline.get('datetime')})")
+        return Gate("fps", "missing", f"{where}: {e}; make it with: {fps_baseline_command(profile)}")
+    log(f"{where}: measuring (baseline {_rel(path)}, {baseline.get('created')})")
     return judge_fps(measure_fps(profile, threads, overrides), baseline)
 
 
-# --------------------------------------------------------------------------- fvd gate
+# --------------------------------------------------------------------------- quality gate
 
 
-def fvd_threshold(mean: float, std: float, k: float = FVD_K, floor: float = FVD_FLOOR) -> float:
-    return mean + max(k * std, floor * mean)
+def _fmt(k: str, x: float) -> str:
+    return f"{x:.4f}" if k == "ssim" else f"{x:.3f}"
 
 
-def _target(spec: Spec, profile: str, overrides: Iterable[str], row: str | None) -> ResolvedRow:
-    """The gated row at the spec's first seed (the one the gate reads)."""
-    rows = resolve(spec, profile, list(overrides))
-    target = rows[-1] if row is None else select(rows, [row])[0]
-    return target.at_seed(spec.seeds_at(profile)[0])
+def judge_quality(profile: str, values: dict, stored: dict, cls: str | None = None) -> Gate:
+    """Compare evaluated `values` (`quality.evaluate`) with stored values (`quality.read_stored`, key
+    already checked) of machine class `cls` — or, where it has none, of the class that stored them."""
+    import torch
+
+    where = f"quality gate [{profile}]"
+    cls = cls or machine_class()
+    classes = stored["classes"]
+    if not classes:
+        return Gate("quality", "missing", f"{where}: the stored values hold no machine class; make them: "
+                                          f"{Q.refresh_command(profile)}")
+    own = cls in classes
+    ref_cls = cls if own else sorted(classes)[0]
+    entry = classes[ref_cls]
+    ref, tol = entry["values"], Q.tolerance(entry["noise"])  # the current rule on the stored noise
+    d = Q.differences(values, ref)
+    over = [k for k in Q.FLOORS if not d[k] <= tol[k]]
+    worse = [k for k in over if k in Q.METRICS and
+             ((values[k] > ref[k]) if k in Q.LOWER_IS_BETTER else (values[k] < ref[k]))]
+    identical = values["frames_sha256"] == ref["frames_sha256"]
+    n_same = sum(a == b for a, b in zip(values["window_sha256"], ref["window_sha256"]))
+    summary = ", ".join(f"{k.upper()} {_fmt(k, values[k])} (stored {_fmt(k, ref[k])})" for k in Q.METRICS)
+    summary += f" at N={values['n']} windows"
+    if own and entry.get("torch") == torch.__version__:
+        bits = ("generated frames bit-identical to the stored ones" if identical else
+                f"generated frames NOT bit-identical ({n_same}/{len(ref['window_sha256'])} windows equal) on the "
+                f"machine class that stored them")
+    else:
+        bits = (f"machine class {cls} (torch {torch.__version__}) has no stored values: compared with those of "
+                f"{ref_cls} (torch {entry.get('torch')}) within their float-noise tolerance; frames "
+                f"{'bit-identical' if identical else 'not bit-identical'}")
+    if over:
+        changes = "; ".join(f"{k} Δ {d[k]:.3g} > tolerance {tol[k]:.3g}"
+                            + (f" ({'worse' if k in worse else 'better'})" if k in Q.METRICS else "") for k in over)
+        # worse beyond noise is a regression; any other move is still an unexplained change of behaviour
+        label = "REGRESSION" if worse else "CHANGED"
+        return Gate("quality", "fail", f"{where}: {label} — outputs moved beyond float noise: {changes}. {summary}; "
+                                       f"{bits}. If the change is intended, compare the models (dreamer4 compare) "
+                                       f"and store the new values: {Q.refresh_command(profile)}")
+    return Gate("quality", "pass", f"{where}: pass — {summary}; every value within its float-noise tolerance; {bits}")
 
 
-def judge_fvd(record: dict, baseline: dict, row: ResolvedRow, spec: Spec, profile: str) -> Gate:
-    """Compare a current result record of `row` with an FVD baseline (`baseline_fvd`'s file)."""
-    where = f"fvd gate [{profile}] row {row.id}"
-    m = record["metrics"]
-    want = {"row": row.id, "config_hash": row.config_hash, "spec version": spec.version,
-            "fvd_chunks": m.get("fvd_chunks"), "fvd_extractor": m.get("fvd_extractor")}
-    have = {"row": baseline.get("row"), "config_hash": baseline.get("config_hash"),
-            "spec version": baseline.get("spec", {}).get("version"), "fvd_chunks": baseline.get("fvd_chunks"),
-            "fvd_extractor": baseline.get("fvd_extractor")}
-    differ = [f"{k} {have[k]!r} → {want[k]!r}" for k in want if have[k] != want[k]]
-    fvds = [s.get("fvd") for s in baseline.get("seeds", [])]
-    if not differ and len(fvds) < FVD_MIN_SEEDS:
-        differ = [f"{len(fvds)} seed(s), at least {FVD_MIN_SEEDS} needed"]
-    if differ:
-        return Gate("fvd", "missing", f"{where}: the baseline was made for other inputs ({'; '.join(differ)}); "
-                                      f"refresh it: {fvd_baseline_command(profile)}")
-    mean, std = statistics.mean(fvds), statistics.stdev(fvds)
-    limit = fvd_threshold(mean, std)
-    fvd = m["fvd"]
-    detail = (f"FVD {fvd:.2f} (N={m['fvd_chunks']}) vs baseline {mean:.2f} ± {std:.2f} over seeds "
-              f"{[s.get('seed') for s in baseline['seeds']]} ({_pct(fvd / mean - 1)}); limit {limit:.2f} = mean + "
-              f"max({FVD_K:g}·std, {100 * FVD_FLOOR:.0f}% of mean)")
-    if fvd > limit:
-        return Gate("fvd", "fail", f"{where}: REGRESSION — {detail}")
-    return Gate("fvd", "pass", f"{where}: pass — {detail}")
+def quality_gate(profile: str, stored_path: str | Path | None = None, frames_path: str | Path = Q.FRAMES_PATH,
+                 extractor=None, log: Callable[[str], None] = print) -> Gate:
+    from dreamer4.metrics.i3d import I3D_EXTRACTOR_ID
+    from dreamer4.world_model import WorldModelError, load_world_model
 
-
-def fvd_gate(profile: str, spec_path: str | Path = CASCADE, results_root: str | Path = "results",
-             row: str | None = None, overrides: Iterable[str] = ()) -> Gate:
-    spec = load_spec(spec_path)
-    target = _target(spec, profile, overrides, row)
-    where = f"fvd gate [{profile}] row {target.id}"
-    path = seed_path(results_root, spec, profile, target.id, target.config.seed)
-    record = read_result(path)
-    why = staleness(record, target, spec)
-    if why is None and not isinstance(record["metrics"].get("fvd"), (int, float)):
-        why = "no FVD in it"
-    if why is not None:
-        return Gate("fvd", "missing", f"{where}: no current result at {path} ({why}); make it with: "
-                                      f"dreamer4 cascade run --profile {profile} --rows {target.id}")
-    bpath = fvd_baseline_path(spec, profile, results_root)
-    baseline = read_result(bpath)
-    if baseline is None:
-        return Gate("fvd", "missing", f"{where}: no FVD baseline at {bpath}; make it with: "
-                                      f"{fvd_baseline_command(profile)}")
-    return judge_fvd(record, baseline, target, spec, profile)
-
-
-# --------------------------------------------------------------------------- fvd baseline
-
-
-def _profile_seed_stages(stages: Iterable[Stage], seed: int, shared_dir: Path) -> tuple[Stage, ...]:
-    """The shared stages run at the profile's `seed` in the main cascade's shared folder (module docstring)."""
-
-    def at(stage: Stage) -> Stage:
-        def run(cfg, shared, work_dir):
-            return stage.run(dataclasses.replace(cfg, seed=seed), shared, shared_dir)
-
-        return Stage(stage.name, run, stage.sections)
-
-    return tuple(at(s) for s in stages)
-
-
-def _stderr(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
-
-
-def baseline_fvd(profile: str, seeds: Iterable[int] = (0, 1, 2), spec_path: str | Path = CASCADE,
-                 row: str | None = None, overrides: Iterable[str] = (), results_root: str | Path = "results",
-                 reseed_shared: bool = False, measure: Measure | None = None, stages: Iterable[Stage] | None = None,
-                 log: Callable[[str], None] = _stderr) -> dict:
-    """Measure the row once per seed (resumable: a seed with a current result is kept) and write
-    `fvd_baseline.json`; return its content. `measure` / `stages`: as `run_cascade` (None = its defaults)."""
-    from dreamer4.experiments import cascade
-
-    seeds, overrides = list(dict.fromkeys(seeds)), list(overrides)
-    if len(seeds) < FVD_MIN_SEEDS:
-        raise ValueError(f"an FVD baseline needs at least {FVD_MIN_SEEDS} seeds, got {seeds}")
-    spec = load_spec(spec_path)
-    target = _target(spec, profile, overrides, row)
-    cfg = target.config
-    runs = cfg.path(cfg.runs_dir)
-    stages = tuple(cascade.DEFAULT_STAGES if stages is None else stages)
-    if not reseed_shared:
-        stages = _profile_seed_stages(stages, cfg.seed, runs / "shared")
-    per_seed = []
-    for k in seeds:
-        root = results_dir(results_root, spec, profile) / "seeds" / f"seed{k}"
-        (record,) = run_cascade(profile, spec_path, [target.id], measure, stages=stages, overrides=overrides,
-                                results_root=root, work_dir=runs / "regress" / f"seed{k}", seeds=[k],
-                                any_seeds=True, log=log)
-        m = record["metrics"]
-        per_seed.append({"seed": k, "fvd": m["fvd"], "fvd_spread": m.get("fvd_spread"), "fvd_chunks": m["fvd_chunks"],
-                         "fvd_extractor": m["fvd_extractor"], "config_hash": record["config_hash"],
-                         "result": spec_relpath(seed_path(root, spec, profile, target.id, k)),
-                         "git_commit": record.get("code_version", {}).get("git_commit"),
-                         "wall_s": record.get("wall_s")})
-    protocol = {(s["fvd_chunks"], s["fvd_extractor"]) for s in per_seed}
-    if len(protocol) != 1:
-        raise ValueError(f"the seeds' FVDs were measured under different protocols (N, extractor): {sorted(protocol)}")
-    fvds = [s["fvd"] for s in per_seed]
-    mean, std = statistics.mean(fvds), statistics.stdev(fvds)
-    header = run_record(cfg)
-    shared_dir = spec_relpath(runs / "shared")
-    baseline = {
-        "baseline_format": BASELINE_FORMAT, "experiment": spec.experiment,
-        "spec": {"path": spec_relpath(spec.path), "version": spec.version}, "profile": profile,
-        "row": target.id, "row_name": target.name, "config_hash": header["config_hash"],
-        "fvd_chunks": per_seed[0]["fvd_chunks"], "fvd_extractor": per_seed[0]["fvd_extractor"],
-        "seeds": per_seed, "mean": mean, "std": std, "n": len(fvds),
-        "gate": {"rule": "fail when fvd > mean + max(k·std, floor·mean)", "k": FVD_K, "floor": FVD_FLOOR,
-                 "threshold": fvd_threshold(mean, std)},
-        "shared_stages": ("reseeded per seed" if reseed_shared else
-                          f"profile seed {cfg.seed}, the main cascade's ({shared_dir})"),
-        "overrides": overrides, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "config": header["config"], "provenance": provenance(),
-    }
-    path = fvd_baseline_path(spec, profile, results_root)
-    atomic_write_json(path, baseline)
-    log(f"fvd baseline [{profile}] row {target.id}: {mean:.2f} ± {std:.2f} over seeds {seeds} → {path}")
-    return baseline
+    where = f"quality gate [{profile}]"
+    if profile not in Q.PROTOCOLS:
+        return Gate("quality", "missing", f"{where}: no quality gate at this profile (it runs at "
+                                          f"{', '.join(Q.PROTOCOLS)})")
+    prot = Q.PROTOCOLS[profile]
+    bundle = Q.bundle_dir(profile)
+    make = "make smoke-model" if profile == "smoke" else f"make golden-model PROFILE={profile}"
+    try:
+        frames = Q.select(Q.load_frames(frames_path), prot)
+        eid = extractor.extractor_id if extractor is not None else f"{I3D_EXTRACTOR_ID}:fp32"
+        key = Q.gate_key(profile, bundle, frames, eid)
+    except WorldModelError as e:
+        return Gate("quality", "missing", f"{where}: {e}; make it: {make}")
+    except Q.QualityInputError as e:
+        return Gate("quality", "missing", f"{where}: {e}")
+    path = Path(stored_path) if stored_path is not None else Q.stored_path(profile)
+    try:
+        stored = Q.read_stored(path)
+    except Q.QualityInputError as e:
+        return Gate("quality", "missing", f"{where}: {e}; make them: {Q.refresh_command(profile)}")
+    stale = Q.stale_fields(stored["key"], key)
+    if stale:
+        return Gate("quality", "missing", f"{where}: stored quality values are stale ({'; '.join(stale)}): "
+                                          f"run `{Q.refresh_command(profile)}`")
+    try:
+        wm = load_world_model(bundle, profile)
+    except WorldModelError as e:
+        return Gate("quality", "missing", f"{where}: {e}; make it: {make}")
+    log(f"{where}: generating {prot.windows} × {prot.horizon} frames with {wm.name}, then I3D on "
+        f"{2 * prot.windows} clips (stored values {_rel(path)})")
+    ev = Q.evaluate(wm, frames, prot, extractor if extractor is not None else Q.make_extractor(prot))
+    gate = judge_quality(profile, ev["values"], stored)
+    return Gate(gate.name, gate.status, f"{gate.message} [{ev['eval_s']:.0f} s]")
 
 
 # --------------------------------------------------------------------------- CLI
 
 
-def _spec_file(path: str) -> str:
-    return path if Path(path).exists() or Path(path).is_absolute() else str(REPO_ROOT / path)
-
-
-def _fvd(args) -> Gate:
-    return fvd_gate(args.profile, _spec_file(args.spec), args.results, args.row, args.overrides)
-
-
 def _fps(args) -> Gate:
     return fps_gate(args.profile, args.baseline, args.threads, args.overrides)
+
+
+def _quality(args) -> Gate:
+    return quality_gate(args.profile)
 
 
 def _run(*gates: Callable[[], Gate]) -> None:
@@ -340,64 +284,68 @@ def _run(*gates: Callable[[], Gate]) -> None:
 
 
 def _cmd_check(args):
-    _run(lambda: _fvd(args), lambda: _fps(args))  # the cheap one first
+    _run(lambda: _quality(args), lambda: _fps(args))
 
 
 def _cmd_fps(args):
     _run(lambda: _fps(args))
 
 
-def _cmd_fvd(args):
-    _run(lambda: _fvd(args))
+def _cmd_quality(args):
+    _run(lambda: _quality(args))
 
 
-def _cmd_baseline_fvd(args):
-    # `--seeds 0 1 2 key=value` would hand the overrides to --seeds: take them back
-    seeds = [s for s in args.seeds if "=" not in s]
-    args.overrides = [*args.overrides, *(s for s in args.seeds if "=" in s)]
-    bad = [s for s in seeds if not s.lstrip("-").isdigit()]
-    if bad:
-        print(f"dreamer4: regress baseline-fvd: --seeds takes integers, got {bad}", file=sys.stderr)
-        raise SystemExit(2)
-    try:
-        baseline_fvd(args.profile, [int(s) for s in seeds], _spec_file(args.spec), args.row, args.overrides,
-                     args.results, reseed_shared=args.reseed_shared)
-    except ConfigError:
-        raise  # `dreamer4.cli.main` prints it, exit 2
-    except (ValueError, NotImplementedError) as e:  # too few seeds; a placeholder stage or measure
-        print(f"dreamer4: regress baseline-fvd: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+def _cmd_baseline(args):
+    if args.only in (None, "quality"):
+        if args.profile in Q.PROTOCOLS:
+            Q.refresh(args.profile)
+        else:
+            print(f"quality [{args.profile}]: no quality gate at this profile; skipped", file=sys.stderr)
+    if args.only in (None, "fps"):
+        write_fps_baseline(args.profile, threads=args.threads, overrides=args.overrides)
+
+
+def _cmd_make_smoke_model(args):
+    Q.make_smoke_model(args.out)
+
+
+def _cmd_make_frames(args):
+    path = Q.make_frames(args.data, args.out)
+    print(f"gate frames → {_rel(path)} (the stored quality values of every profile are now stale: "
+          f"{Q.refresh_command('<profile>')})")
 
 
 def add_parser(sub) -> None:
-    """Register `regress check|fps|fvd|baseline-fvd` on an argparse subparsers object (for `dreamer4.cli`)."""
+    """Register `regress check|quality|fps|baseline|make-smoke-model|make-frames` (for `dreamer4.cli`)."""
     from dreamer4.config import PROFILES
 
-    grp = sub.add_parser("regress", help="regression gates: FPS and FVD against committed baselines "
+    grp = sub.add_parser("regress", help="regression gates: generation quality and FPS against committed values "
                                          "(exit 1 on a regression, 2 on missing inputs)"
                          ).add_subparsers(dest="sub", required=True)
     for name, func, text in (
             ("check", _cmd_check, "both gates (make regress)"),
-            ("fps", _cmd_fps, f"normalized interactive FPS vs benchmarks/baselines/<profile>-fps.json "
+            ("quality", _cmd_quality, "the shipped bundle's generations vs benchmarks/baselines/quality-<profile>.json "
+                                      "(fails on any change beyond float noise)"),
+            ("fps", _cmd_fps, f"normalized interactive FPS vs benchmarks/baselines/<profile>-fps-<machine class>.json "
                               f"(fails below -{100 * FPS_TOLERANCE:.0f}%%)"),
-            ("fvd", _cmd_fvd, "the final cascade row's FVD vs results/<experiment>/<profile>/fvd_baseline.json "
-                              f"(fails above mean + max({FVD_K:g}·std, {100 * FVD_FLOOR:.0f}%% of mean))"),
-            ("baseline-fvd", _cmd_baseline_fvd, "measure the final row per seed and write fvd_baseline.json "
-                                                "(trains one model per seed; resumable)")):
+            ("baseline", _cmd_baseline, "measure and store both gates' values on this machine (make regress-baseline)")):
         p = grp.add_parser(name, help=text)
         p.add_argument("--profile", default="small", choices=PROFILES)
-        p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides of the profile config")
-        if name != "fps":
-            p.add_argument("--spec", default="ablations/cascade.yaml", help="spec file (default: %(default)s)")
-            p.add_argument("--results", default="results", help="results root (default: %(default)s)")
-            p.add_argument("--row", default=None, help="row id (default: the spec's last row)")
+        p.add_argument("overrides", nargs="*", metavar="key=value",
+                       help="dotted overrides of the profile config (FPS model only)")
+        if name in ("check", "fps", "baseline"):
+            p.add_argument("--threads", type=int, default=1, help="torch threads of the FPS gate (default: %(default)s)")
         if name in ("check", "fps"):
             p.add_argument("--baseline", default=None,
-                           help="FPS baseline (default: benchmarks/baselines/<profile>-fps.json)")
-            p.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
-        if name == "baseline-fvd":
-            p.add_argument("--seeds", nargs="+", default=["0", "1", "2"], metavar="K",
-                           help=f"seeds (at least {FVD_MIN_SEEDS}; default: 0 1 2)")
-            p.add_argument("--reseed-shared", action="store_true",
-                           help="reseed the shared stages too (each seed trains its own tokenizer)")
+                           help="FPS baseline (default: benchmarks/baselines/<profile>-fps-<machine class>.json)")
+        if name == "baseline":
+            p.add_argument("--only", choices=("quality", "fps"), default=None, help="refresh one gate only")
         p.set_defaults(func=func)
+    p = grp.add_parser("make-smoke-model", help="train checkpoints/smoke/ from nothing (~2 min; then "
+                                                "`dreamer4 regress baseline --profile smoke --only quality`)")
+    p.add_argument("--out", default=None, help="bundle folder (default: checkpoints/smoke)")
+    p.set_defaults(func=_cmd_make_smoke_model)
+    p = grp.add_parser("make-frames", help="rebuild benchmarks/baselines/quality-frames.npz from a dataset's holdout")
+    p.add_argument("--data", default="data/small", help="dataset folder (default: %(default)s)")
+    p.add_argument("--out", default=str(Q.FRAMES_PATH), help="frames file (default: %(default)s)")
+    p.set_defaults(func=_cmd_make_frames)
