@@ -30,12 +30,9 @@ import platform
 import statistics
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Iterable
+from typing import Iterable
 
-from dreamer4.config import load_config, to_dict
-
-if TYPE_CHECKING:
-    from dreamer4.config import Config
+from dreamer4.config import Config, canonical, load_config, to_dict
 
 FPS_STEPS = 4  # K of the gated FPS (the final design's K)
 MODEL_SECTIONS = ("dynamics", "tokenizer", "objective", "sampling")  # what the FPS model is built from
@@ -156,8 +153,11 @@ def normalized_fps(fps: list[float], ref_s: list[float]) -> list[float]:
 
 
 def model_hash(cfg: Config) -> str:
-    """Hash of the config sections the FPS model is built from (other sections do not stale the baseline)."""
-    blob = json.dumps({s: to_dict(getattr(cfg, s)) for s in MODEL_SECTIONS}, sort_keys=True, default=list)
+    """Hash of the config sections the FPS model is built from (other sections do not stale the baseline),
+    in canonical form: a field added to the config later, at its default, or one that only chooses how
+    frames are computed (`config.EXECUTION_ONLY`) leaves the hash — and the baseline — as it was."""
+    d = canonical(to_dict(cfg), Config)
+    blob = json.dumps({s: d[s] for s in MODEL_SECTIONS}, sort_keys=True, default=list)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
