@@ -34,7 +34,7 @@ bench: install
 # - quality: the bundle checkpoints/$(PROFILE)/ continues the committed holdout windows
 #   (benchmarks/baselines/quality-frames.npz) with fixed seeds; PSNR/SSIM per window and step, FVD, KVD vs
 #   benchmarks/baselines/quality-$(PROFILE).json — fails on any change beyond the float noise stored there;
-# - fps: normalized interactive FPS vs benchmarks/baselines/$(PROFILE)-fps-<machine class>.json (-15%).
+# - fps: normalized interactive FPS vs benchmarks/baselines/$(PROFILE)-fps-<machine class>.json (-25%).
 # Exit 1 on a regression, 2 when an input is missing or stale (the message names the command that makes it).
 regress: install
 	$(PY) -m dreamer4 regress check --profile $(PROFILE)

@@ -49,13 +49,15 @@ def test_fps_gate_passes_on_its_baseline_and_within_tolerance_fails_on_a_planted
     baseline = R.read_fps_baseline(_write_bench_json(tmp_path / "b.json", _measured(0.5)))
     assert baseline["fps_normalized"] == 0.5 and baseline["created"] == "2026-01-01T00:00:00"
     assert R.judge_fps(_measured(0.5), baseline).status == "pass"
-    assert R.judge_fps(_measured(0.5 * 0.9), baseline).status == "pass"  # −10%: within −15%
+    tol = R.FPS_TOLERANCE
+    assert R.judge_fps(_measured(0.5 * (1 - tol + 0.02)), baseline).status == "pass"  # just within the tolerance
     assert R.judge_fps(_measured(0.5 * 1.4), baseline).status == "pass"  # faster is never a regression
-    for drop in (0.84, 0.7):
+    for drop in (1 - tol - 0.01, 0.5):
         gate = R.judge_fps(_measured(0.5 * drop), baseline)
         assert gate.status == "fail" and gate.code == 1, gate
-        assert "REGRESSION" in gate.message and "vs baseline 0.500" in gate.message and "tolerance -15%" in gate.message
-    assert f"{100 * (0.7 - 1):+.1f}%" in R.judge_fps(_measured(0.35), baseline).message
+        assert "REGRESSION" in gate.message and "vs baseline 0.500" in gate.message
+        assert f"tolerance -{100 * tol:.0f}%" in gate.message
+    assert f"{100 * (0.5 - 1):+.1f}%" in R.judge_fps(_measured(0.25), baseline).message
 
 
 def test_fps_gate_refuses_a_baseline_made_for_other_inputs(tmp_path):
@@ -69,7 +71,7 @@ def test_fps_gate_refuses_a_baseline_made_for_other_inputs(tmp_path):
 
 def test_fps_cli_exit_codes_and_missing_baseline_message(tmp_path, monkeypatch, capsys):
     path = _write_bench_json(tmp_path / "smoke-fps.json", _measured(0.5))
-    monkeypatch.setattr(R, "measure_fps", lambda profile, threads, overrides: _measured(0.5 * 0.7))
+    monkeypatch.setattr(R, "measure_fps", lambda profile, threads, overrides: _measured(0.5 * 0.5))
     with pytest.raises(SystemExit) as e:
         main(["regress", "fps", "--profile", PROFILE, "--baseline", str(path)])
     assert e.value.code == 1 and "REGRESSION" in capsys.readouterr().err

@@ -36,7 +36,10 @@ from dreamer4.experiments import quality as Q
 from dreamer4.experiments.fps import FPS_PROTOCOLS, machine_class, measure_fps
 from dreamer4.io import atomic_write_json
 
-FPS_TOLERANCE = 0.15  # normalized FPS may fall at most 15% below its baseline
+# Normalized FPS may fall at most 25% below its baseline: on this shared 2-core machine it moved between
+# 0.456 and 0.546 from one load regime to another (baselines taken 20 minutes apart: 0.537 and 0.462), a
+# −16% swing that −15% would report as a regression; a 2× slow-down (−50%) stays far outside.
+FPS_TOLERANCE = 0.25
 BASELINE_FORMAT = 2  # 2: one file per machine class, written by `write_fps_baseline`
 BASELINES = REPO_ROOT / "benchmarks" / "baselines"
 EXIT = {"pass": 0, "fail": 1, "missing": 2}
