@@ -233,9 +233,14 @@ class SamplingConfig:
     # the posterior mean E[z_t | context, action] (the flow term's target) — the MSE-optimal
     # continuation, which PSNR rewards and copy-last-frame is judged against (docs/dynamics.md).
     mean: bool = False
-    # Stream on the fast path (`DynamicsStream` / `DecodeStream`: ring-buffer KV cache, fused passes,
-    # torch.compile at batch 1); false = the eager reference path. Same frames up to float rounding.
+    # Stream on the fast path (`DynamicsStream` / `DecodeStream`: ring-buffer KV cache, fused one-frame
+    # passes); false = the eager reference path. The same frames up to float rounding (tested).
     fast: bool = True
+    # torch.compile the fast path's batch-1 streams (interactive play, FPS measurement): a one-off
+    # compile per architecture and process (tens of seconds on 2 CPU cores), falling back to the eager
+    # fast path with a warning where compiling fails. Batched streams stay eager (per-op overhead is
+    # amortized over the batch and their rollouts are short).
+    compile: bool = True
     eval_rollouts: int = 2  # holdout rollouts per evaluation during dynamics training
     eval_context: int = 4  # holdout context frames given to each rollout (≤ transformer context)
     eval_frames: int = 8  # frames generated per rollout
@@ -716,11 +721,12 @@ def to_dict(cfg: Any) -> dict:
 # that results stay current across them: the DDP test proves N ranks × B/N equal 1 rank × B, and
 # where data and runs live is not what they are (a dataset's identity is its manifest checksum,
 # which the stages that read it key their outputs by).
-EXECUTION_ONLY = {TrainConfig: ("parallel",), Config: ("data_dir", "runs_dir")}
+EXECUTION_ONLY = {TrainConfig: ("parallel",), Config: ("data_dir", "runs_dir"),
+                  SamplingConfig: ("fast", "compile")}  # how frames are computed, not which (equal up to rounding)
 # Fields added after results were stored, hashed only when set away from their default (which
 # reproduces the earlier behaviour exactly), so adding them left those results current.
 ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed", "context_skip": False},
-               SamplingConfig: {"mean": False, "fast": True},
+               SamplingConfig: {"mean": False},
                AgentConfig: {"continuation": False, "extra_source": "none", "extra_episodes": 64, "extra_items": 2,
                              "extra_length": 1000,
                              "continuation_scale": 1.0},

@@ -57,6 +57,7 @@ from torch import Tensor, nn
 from dreamer4.actions import ActionEncoder, ActionValue, get_action_space
 from dreamer4.config import Config, ConfigError, DynamicsConfig, TransformerConfig
 from dreamer4.nn import KVCache, TokenLayout, Transformer
+from dreamer4.nn.stream import StreamingPass, param_version
 
 
 class DynamicsOutput(NamedTuple):
@@ -360,9 +361,107 @@ class DynamicsModel(nn.Module):
     def init_cache(self, batch_size: int) -> KVCache:
         return self.transformer.init_cache(batch_size)
 
+    def stream(self, batch_size: int, compile: bool = False) -> DynamicsStream:
+        """One-frame passes at a fixed batch with a ring-buffer cache (`DynamicsStream`)."""
+        return DynamicsStream(self, batch_size, compile)
+
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
     @property
     def tokens_per_frame(self) -> int:
         return self.layout.size
+
+
+class DynamicsStream:
+    """The forward pass for one frame (T = 1) of a fixed batch, on a `dreamer4.nn.stream.StreamingPass`
+    (ring-buffer KV cache, folded QK-norm/RoPE tables, only the spatial outputs computed): the fast path
+    of `InteractiveSampler`. `stream(z, tau, d, write)` equals `model(z, tau, d, action, mask,
+    cache=cache, write=write).pred` for the action given to `begin`, up to float summation order.
+
+    Per frame `begin(action, mask)` encodes the action once (it is the same for the K + 1 passes);
+    each (τ, d) pair's shortcut token is embedded once and reused, keyed on the parameters' versions,
+    as are the spatial input bias and position embedding: weights changed in place are picked up at the
+    next `begin`. Agent tokens, if the model has a slot, enter as their learned initial value (their
+    outputs are not computed); single images are not streamed.
+    """
+
+    def __init__(self, model: DynamicsModel, batch_size: int, compile: bool = False):
+        self.model, self.batch_size = model, batch_size
+        self.device, dtype = model.spatial_pos.device, model.spatial_pos.dtype
+        self.pass_ = StreamingPass(model.transformer, model.layout, batch_size, model._slices["spatial"],
+                                   self.device, dtype, compile)
+        self._memo: dict = {}
+        self._key = None
+        self._action = None
+
+    @property
+    def cache(self):
+        return self.pass_.cache
+
+    @property
+    def frames(self) -> int:
+        """Frames written so far."""
+        return self.pass_.cache.pos
+
+    def reset(self) -> None:
+        self.pass_.reset()
+        self._action = None
+
+    def _refresh(self) -> None:
+        m = self.model
+        key = param_version(m.tau_embed.weight, m.d_embed.weight, m.shortcut_proj.weight, m.shortcut_proj.bias,
+                            m.spatial_in.bias, m.spatial_pos)
+        if key != self._key:
+            self._memo = {"spatial_bias": m.spatial_in.bias + m.spatial_pos}
+            self._key = key
+
+    def begin(self, action: ActionValue | None, action_mask: Tensor | None) -> None:
+        """Start a frame: encode its action ((B, 1, …) values, as `DynamicsModel.forward` takes them)."""
+        self._refresh()
+        B, m = self.batch_size, self.model
+        self._action = m.action_encoder(action, action_mask, (B, 1))[:, 0].to(m.spatial_pos.dtype)  # (B, S_a, D)
+
+    def _shortcut(self, tau: float, d: float) -> Tensor:
+        key = ("shortcut", tau, d)
+        if key not in self._memo:
+            m = self.model
+            t, dd = torch.full((1, 1), tau, device=self.device), torch.full((1, 1), d, device=self.device)
+            sc = torch.cat((m.tau_embed(m.tau_index(t)), m.d_embed(m.d_index(dd))), dim=-1)
+            self._memo[key] = m.shortcut_proj(sc)  # (1, 1, D)
+        return self._memo[key]
+
+    def _levels(self, value: float) -> Tensor:
+        key = ("levels", value)
+        if key not in self._memo:
+            self._memo[key] = torch.full((self.batch_size, 1), value, device=self.device)
+        return self._memo[key]
+
+    def __call__(self, z: Tensor, tau: float, d: float, write: bool = False, output: bool = True) -> Tensor | None:
+        """z_τ (B, 1, N_b, D_b) at signal level τ and step d (floats on the K_max grid) → prediction
+        (B, 1, N_b, D_b), or None with `output=False` (a pass that only writes the cache)."""
+        if self._action is None:
+            raise RuntimeError("call begin(action, mask) before a pass")
+        m, B = self.model, self.batch_size
+        if z.shape != (B, 1, m.latent_tokens, m.latent_dim):
+            raise ValueError(f"z must be (B={B}, 1, N_b={m.latent_tokens}, D_b={m.latent_dim}), got {tuple(z.shape)}")
+        dtype = m.spatial_pos.dtype
+        spatial = torch.nn.functional.linear(m.to_tokens(z)[:, 0].to(dtype), m.spatial_in.weight) \
+            + self._memo["spatial_bias"]
+        parts = [self._action, self._shortcut(tau, d).expand(B, 1, -1)]
+        if m.registers:
+            parts.append(m.register_tokens.expand(B, -1, -1))
+        parts.append(spatial)
+        if m.agent_tokens:
+            parts.append(m.agent_tokens_init.expand(B, -1, -1))
+        skip = None
+        if m.context_skip:  # before the pass: the skip reads the last frame written so far
+            if output:
+                skip = m._context_skip(z, self._levels(tau), None, self.pass_.cache, write)
+            else:
+                self.pass_.cache.last_input = (z, self._levels(tau))
+        h = self.pass_(torch.cat(parts, dim=1), write, output)
+        if h is None:
+            return None
+        pred = m.from_tokens(torch.nn.functional.linear(h, m.spatial_out.weight, m.spatial_out.bias)[:, None])
+        return pred if skip is None else pred + skip.to(pred.dtype)

@@ -33,6 +33,17 @@ Notable choices
   recomputes the whole sequence in every pass, without a cache — sees the same noise and must
   give the same frames (tested at fp32, rtol 1e-4).
 
+- Two paths, the same frames up to float rounding (both tested against `generate_uncached`):
+  the fast path (default, `sampling.fast`) streams on a `DynamicsStream` — one-frame passes on a
+  ring-buffer KV cache with folded QK-norm/RoPE tables and only the spatial outputs computed
+  (`dreamer4.nn.stream`), context frames written one by one — and at batch 1 runs it through
+  `torch.compile` (`sampling.compile`; one-off cost per architecture and process, a warning and the
+  eager fast path where compiling fails). `sampling.fast=false` (or `fast=False`) is the eager
+  reference path on `DynamicsModel.forward` with a `KVCache`; models the fast path does not serve
+  (not a `DynamicsModel`, not fp32, autocast on, active dropout) take it too. `path` says which ran.
+  A `StreamDecoder` given to the sampler follows its choice. Measured: docs/transformer.md,
+  "Faster streaming".
+
 Shapes: B batch, T frames, N_b × D_b the tokenizer bottleneck (frames are (B, 1, N_b, D_b)).
 """
 
@@ -45,7 +56,7 @@ from torch import Tensor
 
 from dreamer4.actions import step_action
 from dreamer4.config import ObjectiveConfig, SamplingConfig
-from dreamer4.dynamics import DynamicsModel
+from dreamer4.dynamics import DynamicsModel, DynamicsStream
 from dreamer4.objectives import PARAMETERIZATIONS, check_steps, corrupt, step_condition
 
 Policy = Callable[[Tensor, int], Any]  # (frame latent (B, N_b, D_b), t) -> action for frame t + 1
@@ -54,25 +65,66 @@ Decoder = Callable[[Tensor], Tensor]  # frame latent (B, 1, N_b, D_b) -> pixels
 
 class StreamDecoder:
     """Decoder callback over a causal tokenizer: frame latents → pixels one frame at a time with the
-    tokenizer's own KV cache (`tokenizer.decode_step`); `InteractiveSampler.reset` resets it."""
+    tokenizer's own KV cache; `InteractiveSampler.reset` resets it.
 
-    def __init__(self, tokenizer, batch_size: int = 1):
-        self.tokenizer = tokenizer
+    fast / compile: as `SamplingConfig.fast` / `.compile` — decode on the tokenizer's `DecodeStream`
+    (ring-buffer cache, fused passes; compiled at batch 1) or eagerly with `decode_step`. None = as
+    the sampler it is given to says (on its own: the config defaults, fast and compiled).
+    """
+
+    def __init__(self, tokenizer, batch_size: int = 1, fast: bool | None = None, compile: bool | None = None):
+        self.tokenizer, self.fast, self.compile = tokenizer, fast, compile
+        self._stream = None
         self.reset(batch_size)
 
+    def follow(self, fast: bool, compile: bool) -> None:
+        """Take a sampler's choices where this decoder was given none."""
+        self.fast = fast if self.fast is None else self.fast
+        self.compile = compile if self.compile is None else self.compile
+
+    @property
+    def path(self) -> str:
+        """'compiled', 'fused' or 'eager': how the current stream decodes."""
+        if self._stream is None or self.cache is not None:
+            return "eager"
+        return "compiled" if self._stream.pass_.compile else "fused"
+
+    def _use_fast(self) -> bool:
+        p = next(self.tokenizer.parameters())
+        return self.fast is not False and p.dtype == torch.float32 and not _autocast_on(p.device) \
+            and not (self.tokenizer.training and self.tokenizer.cfg.decoder.dropout > 0)
+
     def reset(self, batch_size: int) -> None:
-        self.cache = self.tokenizer.init_cache(batch_size)
+        self.batch_size = batch_size
+        self.cache = None
+        if self._use_fast():
+            compile = self.compile is not False and batch_size == 1
+            st = self._stream
+            if st is None or (st.batch_size, st.pass_.compile_requested) != (batch_size, compile):
+                self._stream = self.tokenizer.decode_stream(batch_size, compile)
+            self._stream.reset()
+        else:
+            self.cache = self.tokenizer.init_cache(batch_size)
 
     @torch.inference_mode()
     def prefill(self, z: Tensor) -> None:
         """Feed context latents (B, T, N_b, D_b) so later frames decode with their past."""
         for t in range(z.shape[1]):
-            self.tokenizer.decode_step(z[:, t], self.cache)
+            if self.cache is None:
+                self._stream(z[:, t], output=False)
+            else:
+                self.tokenizer.decode_step(z[:, t], self.cache)
 
     @torch.inference_mode()
     def __call__(self, z: Tensor) -> Tensor:
         """(B, 1, N_b, D_b) → (B, 1, H, W, 3) float frames in ≈ [0, 1]."""
+        if self.cache is None:
+            return self._stream(z[:, 0])[:, None]
         return self.tokenizer.decode_step(z[:, 0], self.cache)[:, None]
+
+
+def _autocast_on(device: torch.device) -> bool:
+    return torch.is_autocast_enabled(device.type) if device.type in ("cpu", "cuda") else False
 
 
 def snap_signal(tau: float, k_max: int) -> float:
@@ -80,6 +132,15 @@ def snap_signal(tau: float, k_max: int) -> float:
     if not 0.0 <= tau <= 1.0:
         raise ValueError(f"context signal level τ_ctx={tau} must lie in [0, 1] (1 = clean)")
     return round(tau * k_max) / k_max
+
+
+def _frame_slice(value, t: int):
+    """Frame t of a (B, T, …) action value or mask, kept as (B, 1, …) (None stays None)."""
+    if value is None:
+        return None
+    if isinstance(value, dict):
+        return {k: v[:, t:t + 1] for k, v in value.items()}
+    return value[:, t:t + 1]
 
 
 def _cat_actions(actions: list, space) -> Any:
@@ -104,8 +165,13 @@ class InteractiveSampler:
     """Stream frames from a `DynamicsModel` with its KV cache (see the module docstring)."""
 
     def __init__(self, model: DynamicsModel, objective: ObjectiveConfig, sampling: SamplingConfig,
-                 decode: Decoder | None = None, steps: int | None = None, context_signal: float | None = None):
+                 decode: Decoder | None = None, steps: int | None = None, context_signal: float | None = None,
+                 fast: bool | None = None, compile: bool | None = None):
         self.model, self.objective, self.decode = model, objective, decode
+        self.fast = sampling.fast if fast is None else fast
+        self.compile = sampling.compile if compile is None else compile
+        if isinstance(decode, StreamDecoder):
+            decode.follow(self.fast, self.compile)
         self.steps = sampling.steps if steps is None else steps
         check_steps(self.steps, objective.k_max)
         if model.k_max != objective.k_max:
@@ -120,6 +186,7 @@ class InteractiveSampler:
             raise ValueError(f"sampling.mean is one pass per frame, got steps={self.steps}")
         self.d_cond = self.d_min if self.mean else step_condition(objective, self.d)
         self.cache = None
+        self.stream: DynamicsStream | None = None  # the fast path's state while one is in use
         self.frames = 0  # frames in the stream so far (context + generated)
 
     @property
@@ -153,8 +220,17 @@ class InteractiveSampler:
         """Start a stream: empty cache, then (optionally) prefill `context` (B, Tc, N_b, D_b) clean
         latents with their actions in one write pass (after corrupting them to τ_ctx)."""
         device = device or next(self.model.parameters()).device
-        self.cache = self.model.init_cache(batch_size)
-        self.frames = 0
+        self.batch_size, self.frames = batch_size, 0
+        if self._use_fast():
+            compile = self.compile and batch_size == 1
+            st = self.stream
+            if st is None or (st.batch_size, st.pass_.compile_requested) != (batch_size, compile):
+                self.stream = self.model.stream(batch_size, compile)
+            self.stream.reset()
+            self.cache = self.stream.cache
+        else:
+            self.stream = None
+            self.cache = self.model.init_cache(batch_size)
         if hasattr(self.decode, "reset"):
             self.decode.reset(batch_size)
             if context is not None:
@@ -166,10 +242,32 @@ class InteractiveSampler:
                 raise ValueError(f"context batch {B} != batch_size {batch_size}")
             noise = torch.cat([self._noise(B, generator, device) for _ in range(Tc)], dim=1)
             z_ctx = corrupt(context.to(device), noise, torch.full((B, Tc), self.context_signal, device=device))
-            self.model(z_ctx, torch.full((B, Tc), self.context_signal, device=device),
-                       torch.full((B, Tc), self.d_min, device=device), context_action, context_mask,
-                       cache=self.cache, write=True)
+            if self.stream is None:
+                self.model(z_ctx, torch.full((B, Tc), self.context_signal, device=device),
+                           torch.full((B, Tc), self.d_min, device=device), context_action, context_mask,
+                           cache=self.cache, write=True)
+            else:  # frame by frame: a frame's K/V depend only on it and the frames before (block-causal)
+                for t in range(Tc):
+                    self.stream.begin(_frame_slice(context_action, t), _frame_slice(context_mask, t))
+                    self.stream(z_ctx[:, t:t + 1], self.context_signal, self.d_min, write=True, output=False)
             self.frames = Tc
+
+    @property
+    def path(self) -> str:
+        """'compiled', 'fused' or 'eager': how the current stream runs (after `reset`)."""
+        if self.stream is None:
+            return "eager"
+        return "compiled" if self.stream.pass_.compile else "fused"
+
+    def _use_fast(self) -> bool:
+        """The fast path serves a plain `DynamicsModel` in fp32 without autocast (and without active
+        dropout); anything else (e.g. the agent's task-conditioned wrapper) streams eagerly."""
+        m = self.model
+        if not (self.fast and isinstance(m, DynamicsModel)):
+            return False
+        p = m.spatial_pos
+        return p.dtype == torch.float32 and not _autocast_on(p.device) and \
+            not (m.training and m.transformer.blocks[0].drop.p > 0)
 
     @torch.inference_mode()
     def step(self, action=None, generator: torch.Generator | None = None) -> Tensor:
@@ -178,11 +276,13 @@ class InteractiveSampler:
         (B, 1, N_b, D_b). Exactly K read-only passes + 1 write pass."""
         if self.cache is None:
             raise RuntimeError("call reset() before step()")
-        B = self.cache.batch_size
+        B = self.batch_size
         device = next(self.model.parameters()).device
         action = step_action(self.model.space, action, B, device)
         mask = None if action is None else torch.ones(B, 1, dtype=torch.bool, device=device)
         z = self._noise(B, generator, device)
+        if self.stream is not None:
+            return self._fast_step(z, action, mask, generator)
         d_cond = self._levels(B, self.d_cond, device)
         for i in range(self.steps):
             tau = self._levels(B, i * self.d, device)
@@ -191,6 +291,19 @@ class InteractiveSampler:
         ctx_tau = self._levels(B, self.context_signal, device)
         z_ctx = corrupt(z, self._noise(B, generator, device), ctx_tau)
         self.model(z_ctx, ctx_tau, self._levels(B, self.d_min, device), action, mask, cache=self.cache, write=True)
+        self.frames += 1
+        return z
+
+    def _fast_step(self, z: Tensor, action, mask, generator) -> Tensor:
+        """`step` on the `DynamicsStream`: the same passes, noise draws and updates."""
+        st, B = self.stream, self.batch_size
+        st.begin(action, mask)
+        for i in range(self.steps):
+            tau = i * self.d
+            out = st(z, tau, self.d_cond)
+            z = z + self.d * self.par.to_v(out, z, st._levels(tau))
+        z_ctx = corrupt(z, self._noise(B, generator, z.device), st._levels(self.context_signal))
+        st(z_ctx, self.context_signal, self.d_min, write=True, output=False)
         self.frames += 1
         return z
 

@@ -42,6 +42,7 @@ from torch import nn
 
 from dreamer4.config import TokenizerConfig
 from dreamer4.nn import KVCache, TokenLayout, Transformer
+from dreamer4.nn.stream import StreamingPass
 
 
 def to_unit(frames: torch.Tensor) -> torch.Tensor:
@@ -208,6 +209,10 @@ class Tokenizer(nn.Module):
         h = self.decoder(self._decoder_tokens(z[:, None]), self.dec_layout, cache=kv, write=True)
         return self._pixels(h)[:, 0]
 
+    def decode_stream(self, batch_size: int, compile: bool = False) -> DecodeStream:
+        """`decode_step` as one-frame passes on a ring-buffer cache (`DecodeStream`)."""
+        return DecodeStream(self, batch_size, compile)
+
     # ----------------------------------------------------------------------- objective
 
     def loss(self, frames: torch.Tensor, perceptual: nn.Module | None = None,
@@ -242,3 +247,29 @@ class Tokenizer(nn.Module):
         linear = 2 * (P * pd * De + N * De * Db + N * Db * Dd + P * Dd * pd)
         return (self.encoder.flops_per_token(Se, frames) * Se
                 + self.decoder.flops_per_token(Sd, frames) * Sd + linear)
+
+
+class DecodeStream:
+    """`Tokenizer.decode_step` on a `dreamer4.nn.stream.StreamingPass`: one frame of a fixed batch per
+    call, ring-buffer KV cache, and only the read-out tokens computed in the last layer (in a `time` last
+    layer the latents' slots are never read). Equal to `decode_step` up to float summation order.
+    Parameters are read at every call."""
+
+    def __init__(self, tokenizer: Tokenizer, batch_size: int, compile: bool = False):
+        self.tokenizer, self.batch_size = tokenizer, batch_size
+        p = tokenizer.latent_pos
+        self.pass_ = StreamingPass(tokenizer.decoder, tokenizer.dec_layout, batch_size,
+                                   tokenizer.dec_layout.slice("readout"), p.device, p.dtype, compile)
+
+    def reset(self) -> None:
+        self.pass_.reset()
+
+    def __call__(self, z: torch.Tensor, output: bool = True) -> torch.Tensor | None:
+        """One frame's z (B, N, Db) after the ones before → frame (B, h, W, 3) (None: `output=False`
+        only feeds the cache, e.g. context frames)."""
+        tok = self.tokenizer
+        h = self.pass_(tok._decoder_tokens(z[:, None])[:, 0], write=True, output=output)
+        if h is None:
+            return None
+        patches = torch.nn.functional.linear(h, tok.to_pixels.weight, tok.to_pixels.bias)
+        return tok.unpatchify(patches[:, None].float())[:, 0]

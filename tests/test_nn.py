@@ -18,6 +18,7 @@ import torch.nn.functional as F
 
 from dreamer4.config import TransformerConfig
 from dreamer4.nn import Group, TokenLayout, Transformer, attend, attention_mask
+from dreamer4.nn.stream import StreamingPass, prune_plan
 
 W, HEADS = 32, 4  # head_dim 8: RoPE pairs split 2/1/1 in dense layers
 MODES = {  # name → (temporal_every, temporal_mode), depth 4
@@ -336,6 +337,78 @@ def test_cache_errors():
             model(torch.randn(2, 1, 4, W), cache=cache)
         with pytest.raises(ValueError, match="not made by this model"):
             model(torch.randn(2, 1, 4, W), cache=make("every4-dense").init_cache(2))
+
+
+# --------------------------------------------------------------------------- fast one-frame passes
+
+
+@pytest.mark.parametrize("mode", ["dense", "every4-dense", "every4-time", "every2-time"])
+@pytest.mark.parametrize("softcap", [None, 2.0])
+@pytest.mark.parametrize("outputs", [None, "spatial", "agent"])
+def test_streaming_pass_equals_full(mode, softcap, outputs):
+    """`StreamingPass` (ring-buffer cache, one frame per call) == the full pass, through 3 wrap-arounds of
+    the ring (T=9 > C=3), with read passes in between that must leave no trace, write-only passes, the
+    agent group's isolation masks, GQA, and only the read-out tokens computed."""
+    model = make(mode, kv_heads=2, softcap=softcap)
+    lay = dynamics_layout()
+    out = None if outputs is None else lay.slice(outputs)
+    x = torch.randn(2, 9, lay.size, W)
+    with torch.no_grad():
+        full = model(x, lay)[:, :, out or slice(None)]
+        sp = StreamingPass(model, lay, 2, outputs=out)
+        for t in range(x.shape[1]):
+            for _ in range(2):  # denoising-like read passes on other inputs
+                assert sp(torch.randn_like(x[:, t]), write=False).shape == full[:, t].shape
+            read = sp(x[:, t], write=False)
+            torch.testing.assert_close(read, full[:, t], rtol=1e-4, atol=1e-5)
+            if t % 3 == 2:
+                assert sp(x[:, t], write=True, output=False) is None
+            else:
+                torch.testing.assert_close(sp(x[:, t], write=True), read, rtol=0, atol=0)
+        assert sp.cache.pos == x.shape[1] and sp.cache.frames == model.context - 1
+
+
+def test_prune_plan_computes_only_what_is_read():
+    # tokenizer decoder (space, time) reading the read-outs: the space layer's queries / MLP run on the
+    # read-out rows only, and the time layer never sees the latents' slots
+    assert prune_plan(("space", "time"), 200, (100, 200)) == ((None, (100, 200)), (None, None))
+    # a last space layer: every token stays a key, queries for the read rows only
+    assert prune_plan(("time", "space"), 9, (2, 6)) == ((None, None), (None, (2, 6)))
+    # dense layers keep every token; nothing is pruned when everything is read
+    assert prune_plan(("dense",) * 3, 9, (2, 6)) == ((None, None), (None, None), (None, (2, 6)))
+    assert prune_plan(("space", "time"), 9, (0, 9)) == ((None, None), (None, None))
+    # two trailing time layers after a space layer
+    assert prune_plan(("space", "time", "time"), 9, (6, 9)) == ((None, (6, 9)), (None, None), (None, None))
+
+
+def test_streaming_pass_reads_weights_changed_in_place():
+    """Weights (QK-norm gains included, folded into the RoPE tables) changed in place between frames are
+    used from the next frame on, as by `Transformer.forward`; the state_dict is untouched."""
+    model = make("every2-time", kv_heads=2, softcap=2.0)
+    keys = list(model.state_dict())
+    lay = decoder_layout()
+    x = torch.randn(1, 6, lay.size, W)
+    with torch.no_grad():
+        cache, sp = model.init_cache(1), StreamingPass(model, lay, 1)
+        for t in range(x.shape[1]):
+            if t == 3:
+                model.blocks[1].attn.q_norm.weight.mul_(1.5)
+                model.blocks[0].mlp.w13.weight.mul_(0.7)
+            ref = model(x[:, t:t + 1], lay, cache=cache, write=True)[:, 0]
+            torch.testing.assert_close(sp(x[:, t], write=True), ref, rtol=1e-4, atol=1e-5)
+    assert list(model.state_dict()) == keys
+
+
+def test_streaming_pass_errors():
+    model = make("every2-time")
+    sp = StreamingPass(model, encoder_layout(), 2)
+    with torch.no_grad():
+        with pytest.raises(ValueError, match=r"x must be \(B=2, S=6, D=32\)"):
+            sp(torch.randn(1, 6, W), write=True)
+        with pytest.raises(ValueError, match="write the cache, return outputs, or both"):
+            sp(torch.randn(2, 6, W), write=False, output=False)
+    with pytest.raises(ValueError, match="contiguous slice"):
+        StreamingPass(model, encoder_layout(), 1, outputs=slice(0, 6, 2))
 
 
 # --------------------------------------------------------------------------- attention core

@@ -153,6 +153,21 @@ def test_streaming_equals_batch_fp32(tok):
                                rtol=1e-4, atol=1e-5)
 
 
+@torch.no_grad()
+def test_decode_stream_equals_decode_step(tok):
+    """The fast decoder (`DecodeStream`: ring-buffer cache, read-out tokens only in the last layer)
+    frame by frame == `decode_step`, past the context window (7 > 4), context frames fed without output."""
+    z = tok.encode(frames(B=2, T=7))
+    ref_cache, ds = tok.decoder.init_cache(2), tok.decode_stream(2)
+    for t in range(z.shape[1]):
+        ref = tok.decode_step(z[:, t], ref_cache)
+        if t < 2:
+            assert ds(z[:, t], output=False) is None
+        else:
+            torch.testing.assert_close(ds(z[:, t]), ref, rtol=1e-4, atol=1e-5)
+    assert ds.pass_.cache.pos == 7
+
+
 # --------------------------------------------------------------------------- shapes / padding
 
 

@@ -3,7 +3,10 @@
 - `interactive_fps`: batch 1, frame after frame with the KV cache (K passes + 1 cache write per
   frame), each frame decoded to pixels by the tokenizer callback when one is given; after a warm-up
   that fills the context window (steady state of the sliding cache); FPS = 1 / median frame time.
-  Actions come from a fixed cheap policy so the policy's cost is not measured.
+  Actions come from a fixed cheap policy so the policy's cost is not measured. It measures whatever
+  path the sampler streams on — by default the fast one (`sampling.fast`, compiled at batch 1); the
+  result names it (`path`, `decode_path`) and the one-off compile time spent in its warm-up
+  (`compile_s`, 0 when already compiled in this process).
 - `recompute_frame_seconds`: the same frame without a KV cache — K passes over a window of
   `context` frames (the past frames as context plus the new one), the cost a cache-less sampler
   pays per frame. The cache speed-up at context C is the ratio of the two.
@@ -22,6 +25,7 @@ from typing import Callable
 
 import torch
 
+from dreamer4.nn.stream import compile_seconds
 from dreamer4.sampling import InteractiveSampler
 
 
@@ -46,6 +50,7 @@ def interactive_fps(sampler: InteractiveSampler, frames: int = 32, warmup: int |
     decode = decode and sampler.decode is not None
     warmup = model.context if warmup is None else warmup
     g = torch.Generator(device=device).manual_seed(seed)
+    compiled_before = compile_seconds()
     sampler.reset(1, generator=g, device=device)
     times = []
     action = None  # the first frame starts from nothing
@@ -61,7 +66,9 @@ def interactive_fps(sampler: InteractiveSampler, frames: int = 32, warmup: int |
         action = t % model.space.components[0].size if model.space.components[0].kind == "categorical" else None
     median = statistics.median(times)
     return {"fps": 1.0 / median, "frame_s_median": median, "frames": frames, "warmup": warmup,
-            "steps": sampler.steps, "decode": decode, "batch_size": 1, **_machine(device)}
+            "steps": sampler.steps, "decode": decode, "batch_size": 1, "path": sampler.path,
+            "decode_path": getattr(sampler.decode, "path", None) if decode else None,
+            "compile_s": compile_seconds() - compiled_before, **_machine(device)}
 
 
 @torch.inference_mode()

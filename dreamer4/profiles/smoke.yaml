@@ -19,7 +19,7 @@ dynamics:
   spatial_tokens: 4
   registers: 1
   transformer: {width: 32, depth: 2, heads: 2, kv_heads: 1, temporal_every: 2, temporal_mode: time, context: 4}
-sampling: {steps: 2, eval_rollouts: 1, eval_context: 2, eval_frames: 3}
+sampling: {steps: 2, eval_rollouts: 1, eval_context: 2, eval_frames: 3, compile: false}  # no torch.compile in tests
 # agent (docs/agent.md): tiny heads, 3-frame imagination, 2 diamond episodes of 30 steps.
 agent: {head_hidden: 32, bins: 31}
 imagine: {context: 2, horizon: 3, batch_size: 2}
