@@ -193,7 +193,7 @@ def test_malformed_specs_are_rejected_at_load(tmp_path, edit, match):
     ("sampling.steps: 3", r"row 'b'.*K=3 must divide objective.k_max=64"),
     ("sampling.steps: 4.5", r"row 'b'.*sampling.steps.*expected an integer"),
     ("dynamics.spatial_tokens: 3", r"row 'b'.*spatial_tokens=3 must divide"),
-    ("dynamics.transformer.temporal_every: 4", r"profile 'smoke'.*row 'b'.*temporal_every=4 > depth=2"),
+    ("dynamics.transformer.temporal_every: 4", r"profile 'smoke'.*row 'b'.*temporal_every=4 > (dynamics.transformer.)?depth=2"),
 ])
 def test_bad_values_are_rejected_at_resolve_naming_row_and_profile(tmp_path, value, match):
     path = write(tmp_path, TINY.replace("sampling.steps: 4}", value + "}"))
