@@ -6,7 +6,9 @@ The interactive step — K passes + cache write + decode, batch 1 — on the def
 at the benchmark profile and at a peer-like size (`PEER`). Checked: the same frames (latents and pixels
 within float tolerance — an inductor miscompile would show here) and fast ≥ 1.5 × eager (a regression
 guard). The issue's goals (≥ 3× and ≥ 60 FPS at small, ≥ 30 FPS peer-like) are reported in `extra_info`
-(`goals`), with the one-off compile seconds, the paths and the thread count.
+(`goals`), with the one-off compile seconds, the paths, the thread count and (1 thread) per-frame thread
+CPU time (`cpu_ms`: min / median of 60 interleaved frames, also for the fast path without compile — the
+cost insensitive to a busy machine).
 
 Run: `.venv/bin/python -m pytest -q benchmarks/test_bench_streaming.py --benchmark-only -s`.
 Profile: `DREAMER4_BENCH_PROFILE` (default `small`). Threads: `DREAMER4_BENCH_THREADS` (default 1).
@@ -42,6 +44,29 @@ PEER = ["tokenizer.patch=4", "tokenizer.pad=[0,0]", "tokenizer.num_latents=16", 
 GOALS = {"profile": {"fps": 60.0, "speedup": 3.0}, "peer": {"fps": 30.0}}
 
 
+def _cpu_ms(samplers: dict, frames: int = 60) -> dict:
+    """Per-frame thread CPU time (ms; min and median) of a frame and of its step, the paths interleaved frame
+    by frame: what a frame costs this process, insensitive to waiting for a core on a shared machine
+    (1 thread only: `thread_time` counts the calling thread)."""
+    g = {f: torch.Generator().manual_seed(5) for f in samplers}
+    out = {f: {"frame": [], "step": []} for f in samplers}  # by path name
+    with torch.inference_mode():
+        for f, s in samplers.items():
+            s.reset(1, generator=g[f])
+            for t in range(s.model.context):  # a full window first
+                s.decode(s.step(t % 17, g[f]))
+        for t in range(frames):
+            for f, s in samplers.items():
+                t0 = time.thread_time()
+                z = s.step(t % 17, g[f])
+                t1 = time.thread_time()
+                s.decode(z)
+                out[f]["frame"].append(time.thread_time() - t0)
+                out[f]["step"].append(t1 - t0)
+    return {f: {k: {"min": 1e3 * min(v), "median": 1e3 * statistics.median(v)} for k, v in d.items()}
+            for f, d in out.items()}
+
+
 @pytest.mark.parametrize("size", ["profile", "peer"])
 def test_fast_vs_eager_streaming(benchmark, size):
     """Interactive FPS (batch 1, K = 4, decode included), fast vs eager, interleaved."""
@@ -55,6 +80,7 @@ def test_fast_vs_eager_streaming(benchmark, size):
         torch.nn.init.normal_(model.spatial_out.weight, std=0.02)
     samplers = {fast: InteractiveSampler(model, cfg.objective, cfg.sampling, decode=StreamDecoder(tok),
                                          steps=4, fast=fast) for fast in (False, True)}
+    fused = InteractiveSampler(model, cfg.objective, cfg.sampling, decode=StreamDecoder(tok), steps=4, compile=False)
     t0, c0 = time.perf_counter(), compile_seconds()
     frames = model.context + 4  # past the window: the fast path's ring wraps
     ref = [samplers[f].generate(frames, actions=torch.arange(frames)[None] % 17,
@@ -68,15 +94,18 @@ def test_fast_vs_eager_streaming(benchmark, size):
             fps[fast].append(interactive_fps(samplers[fast], frames=24, seed=r)["fps"])
     eager, fast = statistics.median(fps[False]), statistics.median(fps[True])
     achieved = {"fps": fast, "speedup": fast / eager}
+    cpu = _cpu_ms({"eager": samplers[False], "fused": fused, "compiled": samplers[True]}) if THREADS == 1 else None
     benchmark.extra_info.update(
         profile=PROFILE, size=size, threads=THREADS, precision="fp32", steps=4, decode=True, batch_size=1,
         path=samplers[True].path, decode_path=samplers[True].decode.path, fps_eager=eager, fps_fast=fast,
         speedup=fast / eager, fps_eager_repeats=fps[False], fps_fast_repeats=fps[True],
-        compile_s=compile_seconds() - c0, first_generate_s=first_s,
+        compile_s=compile_seconds() - c0, first_generate_s=first_s, cpu_ms=cpu,
         params={"dynamics": model.num_params(), "tokenizer": tok.num_params()},
         goals={k: {"goal": v, "achieved": achieved[k], "met": achieved[k] >= v} for k, v in GOALS[size].items()})
     print(f"\n{size}: eager {eager:.1f} FPS, fast ({samplers[True].path}) {fast:.1f} FPS, {fast / eager:.2f}×, "
-          f"compile {compile_seconds() - c0:.1f} s, {THREADS} thread(s)")
+          f"compile {compile_seconds() - c0:.1f} s, {THREADS} thread(s); CPU ms/frame (min/median) " +
+          ("" if cpu is None else ", ".join(f"{k} {v['frame']['min']:.1f}/{v['frame']['median']:.1f} "
+                                            f"(step {v['step']['min']:.1f})" for k, v in cpu.items())))
     benchmark.pedantic(lambda: None, rounds=1, iterations=1)
     assert fast >= 1.5 * eager, f"fast path {fast:.1f} FPS < 1.5 × eager {eager:.1f} FPS ({size}, {THREADS} threads)"
 
