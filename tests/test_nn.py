@@ -409,6 +409,8 @@ def test_streaming_pass_errors():
             sp(torch.randn(2, 6, W), write=False, output=False)
     with pytest.raises(ValueError, match="contiguous slice"):
         StreamingPass(model, encoder_layout(), 1, outputs=slice(0, 6, 2))
+    with pytest.raises(RuntimeError, match="inference_mode"):
+        sp(torch.randn(2, 6, W), write=True)
 
 
 # --------------------------------------------------------------------------- attention core

@@ -83,6 +83,7 @@ class RingKVCache:
     def __repr__(self):
         return f"RingKVCache(batch={self.batch_size}, pos={self.pos}, context={self.context})"
 
+    @torch.inference_mode()  # the buffers may be inference tensors (made under a sampler's inference_mode)
     def reset(self) -> None:
         self.pos = 0
         self.last_input = None
@@ -420,6 +421,9 @@ class StreamingPass:
                              f"got {tuple(x.shape)}")
         if not (write or output):
             raise ValueError("a pass must write the cache, return outputs, or both")
+        if torch.is_grad_enabled() and (x.requires_grad or self.model.norm.weight.requires_grad):
+            raise RuntimeError("the streaming pass is for inference (its ring buffer is written in place): "
+                               "run under torch.inference_mode() or torch.no_grad()")
         layers, shared = self._frame_inputs()
         y, ran = None, False
         if self.compile and _COMPILE_FAILED:
