@@ -30,6 +30,7 @@ from typing import Any
 import torch
 import yaml
 
+from dreamer4.data.episodes import sha256_file  # re-exported: golden, quality and play hash bundles with it
 from dreamer4.config import REPO_ROOT, Config, ConfigError, canonical, config_hash, merge, to_dict
 from dreamer4.io import atomic_write_bytes, atomic_write_json
 from dreamer4.train.checkpoint import CheckpointError, load_checkpoint, load_weights
@@ -58,14 +59,6 @@ class WorldModel:
         """One line for overlays and reports: where the model came from and its dynamics hash."""
         card = self.cards.get("dynamics", {})
         return f"{self.source} (dynamics {card.get('config_hash', '?')}, {card.get('steps', '?')} steps)"
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def golden_dir(profile: str = "small") -> Path:

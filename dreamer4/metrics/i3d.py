@@ -30,7 +30,6 @@ internally the network runs NCDHW `(B, C, T, H, W)`. Output: `(B, 400)` float lo
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import math
 import pickle
@@ -125,11 +124,9 @@ def load_numpy_pickle(path: str | Path) -> dict:
 
 
 def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    from dreamer4.data.episodes import sha256_file
+
+    return sha256_file(path)
 
 
 # ----------------------------------------------------------------------------- network
