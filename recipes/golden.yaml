@@ -10,7 +10,7 @@
 #              with the context skip — the recipe that beat copy-last-frame in 4 of 4 seeds (session 5)
 #   finetune   shortcut forcing from the pretrained weights, so that K = 4 samples work
 #   eval       per domain, sampled at the play settings and as a mean prediction
-version: 1
+version: 2
 profile: small
 base:
   - data_dir=data/{profile}-golden
@@ -19,8 +19,8 @@ base:
   - train.threads=1
 domains: [overworld, nether]
 tokenizer: [train.steps=2000]
-pretrain: [objective.shortcut=false, train.steps=4000, train.compile=true]
-finetune: [objective.shortcut=true, train.steps=500]
+pretrain: [objective.shortcut=false, train.steps=10000, train.compile=true]
+finetune: [objective.shortcut=true, train.steps=1000]
 # What play uses (K = 4 at the profile's context signal) and the MSE-optimal one-pass continuation.
 eval:
   sampled: [sampling.steps=4]
