@@ -1,7 +1,8 @@
 # The golden small world model (issue 18): what `make golden-model` trains and checkpoints/small ships.
 # docs/dynamics.md "The golden model" has the runs that chose it. Every stage is resumable; budgets are
-# steps (never the clock), precision auto (fp32 on AVX2, bf16 on AMX), one thread per process so that
-# the result does not depend on how busy the other core is.
+# steps (never the clock), precision auto (fp32 on AVX2, bf16 on AMX). The tokenizer trains at one thread;
+# the dynamics at two (≈ 3× faster per step than one on the 2-core AVX2 machine, docs/dynamics.md), so give
+# them the machine alone. The thread count is part of each stage's config hash (it changes the last bits).
 #
 # Stages, each a dotted-override list applied to `profile` (+ `base`, + `seed=S` for the dynamics):
 #   data       both domains into one folder (play switches domains; the overworld is the cascade's data)
@@ -19,8 +20,8 @@ base:
   - train.threads=1
 domains: [overworld, nether]
 tokenizer: [train.steps=2000]
-pretrain: [objective.shortcut=false, train.steps=10000, train.compile=true]
-finetune: [objective.shortcut=true, train.steps=1000]
+pretrain: [objective.shortcut=false, train.steps=10000, train.compile=true, train.threads=2]
+finetune: [objective.shortcut=true, train.steps=1000, train.threads=2]
 # What play uses (K = 4 at the profile's context signal) and the MSE-optimal one-pass continuation.
 eval:
   sampled: [sampling.steps=4]
