@@ -12,7 +12,7 @@ RESULTS ?= results
 JOBS    ?= 2
 STAMP   := .venv/.installed
 
-.PHONY: install test bench golden-model golden-seeds regress regress-baseline smoke-model world-model dynamics-vs-copy table-ablations reproduce-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv departures departures-check scorecard scorecard-check
+.PHONY: install test bench gpu-check golden-model golden-seeds regress regress-baseline smoke-model world-model dynamics-vs-copy table-ablations reproduce-ablations figure-nfe table-actgen table-diamond figures notebooks clean-venv departures departures-check scorecard scorecard-check
 
 install: $(STAMP)
 
@@ -29,6 +29,13 @@ test: install
 
 bench: install
 	$(PY) -m pytest -q benchmarks --benchmark-only
+
+# Every stage for a few steps at reduced gpu-profile sizes on one CUDA device (tokenizer, dynamics, agent,
+# imagination with bf16 autocast and torch.compile; FSDP over a one-rank NCCL group; streaming FPS), one timed
+# line each (dreamer4/experiments/gpu_check.py; aimed at ≤ 5 min, not yet run on a GPU). Exit 1 on any error,
+# 2 without a GPU. ARGS="train.compile=false" etc. override the check's config.
+gpu-check: install
+	$(PY) -m dreamer4 gpu-check $(ARGS)
 
 # Regression gates (docs/cascade.md "Regression gates"), one thread, fp32:
 # - quality: the bundle checkpoints/$(PROFILE)/ continues the committed holdout windows

@@ -321,6 +321,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_golden_parser(sub)  # `dreamer4 golden train`
 
+    from dreamer4.experiments.gpu_check import add_parser as add_gpu_check_parser
+
+    add_gpu_check_parser(sub)  # `dreamer4 gpu-check` (make gpu-check)
+
     enc = sub.add_parser("encode", help="cache a dataset's tokenizer latents")
     _add_common(enc)
     enc.add_argument("--run-dir", default=None, help="tokenizer run folder")

@@ -413,6 +413,8 @@ def fit_agent(cfg: Config, run_dir: str | Path, batches, holdout: dict, dynamics
         if not run.last_ckpt.exists():
             model.load_world_model(dynamics_ckpt)
     model.to(device)
+    if cfg.train.compile:  # as `fit_dynamics`: the transformer's training forwards (Phase 3 streams eagerly)
+        model.dynamics.compile_for_training()
     scales = phase2_scales(cfg)
     norm = RunningRMS(tuple(scales), rate=cfg.objective.loss_rms_rate).to(device)
 

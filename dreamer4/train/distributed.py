@@ -9,7 +9,9 @@ Modes (`train.parallel`, resolved by `resolve_mode`): `none` (one process), `ddp
 `fsdp` (`torch.distributed.fsdp.fully_shard`, FSDP2: parameters, gradients and AdamW state are
 sharded over ranks between steps; the whole model is one unit, gathered for each step — see
 `Parallel` for why not one unit per block).
-`auto` = none for one process, fsdp at the `gpu`/`paper` profiles, ddp below them.
+`auto` = none for one process, fsdp at the `gpu`/`paper` profiles, ddp below them. A forced `ddp`/`fsdp`
+in one process is honoured only over a one-rank process group its caller created (the GPU check's
+FSDP stage); otherwise one process trains unwrapped.
 
 Notable choices:
 
@@ -53,6 +55,11 @@ FSDP_PROFILES = ("gpu", "paper")  # `train.parallel=auto` shards at these profil
 
 
 # --------------------------------------------------------------------------- process group
+
+
+def _grouped() -> bool:
+    """Has this process joined a process group (of any size)?"""
+    return dist.is_available() and dist.is_initialized()
 
 
 def world_size() -> int:
@@ -108,7 +115,10 @@ def resolve_mode(setting: str, profile: str, world: int | None = None) -> str:
     if setting not in ("auto", *MODES):
         raise ConfigError(f"train.parallel={setting!r} is not one of auto, {', '.join(MODES)}")
     if world == 1:
-        return "none"  # one process: nothing to synchronise, whatever was asked for
+        # One process: nothing to synchronise, whatever was asked for — except a forced mode over a
+        # one-rank process group that its caller set up on purpose (`dreamer4 gpu-check` runs the
+        # FSDP path on one GPU that way: `dreamer4.experiments.gpu_check`).
+        return setting if setting in ("ddp", "fsdp") and _grouped() else "none"
     if setting == "none":
         raise ConfigError(f"train.parallel=none with {world} processes would train {world} independent "
                           f"models; use ddp, fsdp or auto")
@@ -288,8 +298,9 @@ class Parallel:
     def __init__(self, model: nn.Module, mode: str, device: torch.device):
         assert mode in MODES, mode
         self.model, self.mode, self.root = model, mode, None
-        if mode != "none" and world_size() == 1:
-            raise RuntimeError(f"train.parallel={mode} needs a process group of more than one rank")
+        if mode != "none" and not _grouped():
+            raise RuntimeError(f"train.parallel={mode} needs a process group (torchrun, or a one-rank "
+                               f"group of the caller's)")
         if mode == "ddp":
             # find_unused_parameters: some trainers leave parameters without a gradient on every
             # step (e.g. the dynamics head under BC from scratch); the extra graph walk is cheap at
