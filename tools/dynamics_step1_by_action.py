@@ -1,7 +1,10 @@
 """Diagnostic (docs/dynamics.md "Quality"): step-1 PSNR of a dynamics run on 96 holdout windows, with the
 recorded vs a shuffled action, split by the recorded action (noop / move / other) and by whether the frame
 changed. Usage: .venv/bin/python tools/dynamics_step1_by_action.py RUN_DIR [key=value ...]
-(e.g. runs/small/dynamics sampling.steps=1). Small profile folders (data/small, runs/small)."""
+(e.g. runs/small/dynamics sampling.steps=1). Folders default to the small profile's (data/small,
+runs/small); the environment variables TOKENIZER, LATENTS, DATA and DOMAIN point it elsewhere (the golden
+model: TOKENIZER=runs/small/golden/tokenizer LATENTS=runs/small/golden/latents DATA=data/small-golden)."""
+import os
 import sys
 
 import numpy as np
@@ -16,10 +19,10 @@ from dreamer4.metrics.image import psnr
 torch.set_num_threads(1)
 run = sys.argv[1]; over = sys.argv[2:]
 cfg = load_config("small", overrides=over)
-tok, _ = load_tokenizer(Path("runs/small/tokenizer"), cfg, torch.device("cpu"))
+tok, _ = load_tokenizer(Path(os.environ.get("TOKENIZER", "runs/small/tokenizer")), cfg, torch.device("cpu"))
 model = load_dynamics(cfg, Path(run), torch.device("cpu"))
-ds = Dataset.open(Path("data/small"))
-win = holdout_windows(ds, "runs/small/latents", ["overworld"], 96, 8, 1)
+ds = Dataset.open(Path(os.environ.get("DATA", "data/small")))
+win = holdout_windows(ds, os.environ.get("LATENTS", "runs/small/latents"), [os.environ.get("DOMAIN", "overworld")], 96, 8, 1)
 truth = win.image[:, 8:]
 copy = win.image[:, 7:8]
 gen = generate_pixels(model, tok, cfg, win, batch=16, seed=0)

@@ -10,7 +10,7 @@ Inputs, all committed, so a fresh clone needs neither data nor training:
   Crafter env at gate time: the gate then measures the model code, not the env or the contractor, and
   costs no env steps; its content hash keys the stored values.
 - **Model**: the bundle `checkpoints/<profile>/` (`dreamer4.world_model`): at `small` the golden model
-  (an interim cascade row until issue 18 exports it), at `smoke` a tiny model `make_smoke_model`
+  (recipes/golden.yaml, docs/dynamics.md "The golden model"), at `smoke` a tiny model `make_smoke_model`
   trains in about two minutes (`make smoke-model`).
 - **Stored values**: `benchmarks/baselines/quality-<profile>.json`, keyed by the bundle's weight sha256s,
   the frames' hash, the protocol and the I3D extractor id (a mismatch is "stale", never compared), and
