@@ -82,12 +82,14 @@ dynamics-vs-copy: install
 # The golden world model (recipes/golden.yaml, docs/dynamics.md "The golden model"): both domains' data,
 # one tokenizer, then dynamics seed 0 (diffusion-forcing pretraining, shortcut finetuning), scored per
 # domain → results/dynamics/$(PROFILE)/golden/seed0/, exported with its cards to checkpoints/$(PROFILE)/.
-# Resumable. `make golden-seeds` trains and scores the recipe's other seeds on the same tokenizer.
+# Resumable. `make golden-seeds` trains and scores the recipe's other seeds on the same tokenizer, then the
+# no-action control of seed 0 (results/dynamics/$(PROFILE)/golden/seed0-no_actions/; ≈ 1.5 h per model on AVX2).
 golden-model: install
 	$(PY) -m dreamer4 golden train --export checkpoints/$(PROFILE)
 
 golden-seeds: install
 	$(PY) -m dreamer4 golden train --seeds 1 2
+	$(PY) -m dreamer4 golden train --control no_actions --seeds 0
 
 # The design cascade (tab:ablations): every row at the spec's seeds, an equal FLOP budget per row;
 # resumable, finished (row, seed) pairs are skipped. RESULTS=DIR reproduces into DIR.

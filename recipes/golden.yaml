@@ -29,6 +29,10 @@ eval:
 # evaluate_dynamics's holdout protocol per domain (the defaults: docs/dynamics.md "Quality").
 protocol: {windows: 128, context: 8, horizon: 16, long_windows: 8, long_frames: 128}
 seeds: [0, 1, 2]
+# The same seed with more overrides on both dynamics stages (`--control NAME`; never exported): every
+# action hidden, the "actions matter" control (scored unlabeled on the same windows and noise seeds).
+controls:
+  no_actions: [loader.action_label_frac=0.0]
 # Departures from the paper this model carries (ids of docs/departures.yaml; the card lists their text).
 departures: [crafter_for_minecraft, scripted_contractor, nether_reskin, scaled_sizes, small_interleave,
              training_budgets, patch_aligned_latents, lpips_random_trunk, bootstrap_frac, tau_grid,

@@ -26,6 +26,7 @@ def _recipe(tmp_path, **changes) -> str:
         "protocol": {"windows": 2, "context": 2, "horizon": 3, "long_windows": 1, "long_frames": 6},
         "seeds": [0, 1],
         "departures": ["context_skip", "df_recipe_vs_copy"],
+        "controls": {"no_actions": ["loader.action_label_frac=0.0"]},
     }
     raw.update(changes)
     path = tmp_path / "recipe.yaml"
@@ -74,7 +75,28 @@ def test_rerun_skips_every_stage(trained, capsys):
     assert "tokenizer →" not in out and "pretrain →" not in out and "eval " not in out
 
 
+def test_a_control_trains_beside_the_seed_hides_every_action_and_is_never_exported(trained):
+    root, recipe, scores = trained
+    control = G.run(recipe, seeds=[0], results=root / "results", control="no_actions")
+    assert sorted(control[0]) == sorted(scores[0])
+    runs = root / "runs" / "seed0-no_actions"
+    for stage in ("pretrain", "finetune"):
+        cfg = yaml.safe_load((runs / stage / "config.yaml").read_text())
+        assert cfg["loader"]["action_label_frac"] == 0.0 and cfg["seed"] == 0
+    record = json.loads((root / "results/dynamics/smoke/golden/seed0-no_actions/overworld-mean/rollouts.json").read_text())
+    assert record["continuation"]["actions"] is False  # its action embeddings never trained: scored unlabeled
+    assert json.loads((root / "results/dynamics/smoke/golden/seed0/overworld-mean/rollouts.json").read_text()
+                      )["continuation"]["actions"] is True
+    assert yaml.safe_load((root / "runs/seed0/pretrain/config.yaml").read_text())["loader"]["action_label_frac"] == 1.0
+    with pytest.raises(ConfigError, match="has no control 'no_such'"):
+        G.run(recipe, control="no_such")
+    with pytest.raises(ConfigError, match="never exported"):
+        G.run(recipe, control="no_actions", export_to=root / "elsewhere")
+
+
 @pytest.mark.parametrize("change, message", [
+    ({"controls": {"no_actions": []}}, "controls must map names to non-empty lists"),
+    ({"controls": {"no_actions": ["loader.action_label_fracc=0"]}}, "loader.action_label_fracc"),
     ({"seeds": []}, "seeds must be a non-empty list"),
     ({"seeds": [0, "a"]}, "seeds must be a non-empty list"),
     ({"stages": 1}, "unknown keys ['stages']"),
@@ -91,4 +113,5 @@ def test_bad_recipes_are_one_line_errors(tmp_path, change, message):
 def test_the_shipped_recipe_resolves():
     recipe = G.load_recipe()
     assert recipe.domains == ["overworld", "nether"] and len(recipe.seeds) >= 3
+    assert recipe.config("pretrain", control="no_actions").loader.action_label_frac == 0.0
     assert not recipe.config("pretrain").objective.shortcut and recipe.config("finetune").objective.shortcut

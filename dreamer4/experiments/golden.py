@@ -17,6 +17,12 @@ checkpoints and `results.json`):
    its hash, both training stages, the scores of step 6 with their sampler settings, the data
    checksum and the recipe's departures from the paper (ids of docs/departures.yaml, with their text).
 
+Controls (`controls:` in the recipe, `--control NAME`): the same seed trained with a few more overrides
+on both dynamics stages — `no_actions` hides every action (`loader.action_label_frac=0`), the
+issue's "actions matter" control — into `seed<S>-<NAME>/` beside the seed's own runs and results, never
+exported. It is scored on the same windows with the same generation seeds, without actions where it never
+saw one (`rollouts.with_actions`), so its `psnr_per_window` pairs with the seed's window by window.
+
 Why a recipe file rather than a profile: the golden model is one trained artefact with stages that
 override different sections (the tokenizer's steps are not the dynamics'), and its card must point at
 one versioned description of how it was made.
@@ -36,7 +42,7 @@ from dreamer4.config import REPO_ROOT, Config, ConfigError, load_config
 
 RECIPE = REPO_ROOT / "recipes" / "golden.yaml"
 RECIPE_KEYS = {"version", "profile", "base", "domains", "tokenizer", "pretrain", "finetune", "eval", "protocol",
-               "seeds", "departures"}
+               "seeds", "departures", "controls"}
 # `evaluate_dynamics`'s holdout protocol (docs/dynamics.md "Quality"); a recipe's `protocol` may change it.
 PROTOCOL = {"windows": 128, "context": 8, "horizon": 16, "long_windows": 8, "long_frames": 128}
 DEPARTURES = REPO_ROOT / "docs" / "departures.yaml"
@@ -48,14 +54,22 @@ class Recipe:
     raw: dict
     sha256: str
 
-    def config(self, *stages: str, seed: int | None = None, extra: tuple[str, ...] = ()) -> Config:
-        """The profile config with `base`, then each named stage's overrides, then `seed=S`, then `extra`."""
+    def config(self, *stages: str, seed: int | None = None, extra: tuple[str, ...] = (),
+               control: str | None = None) -> Config:
+        """The profile config with `base`, then each named stage's overrides, then `seed=S`, then the
+        `control`'s overrides, then `extra`."""
         overrides = list(self.raw.get("base") or [])
         for stage in stages:
             overrides += list(self.raw[stage] if stage in self.raw else self.raw["eval"][stage])
         if seed is not None:  # init, generation noise and data order: independent seeds
             overrides += [f"seed={seed}", f"loader.seed={seed}"]
+        if control is not None:
+            overrides += list(self.controls[control])
         return load_config(self.raw["profile"], overrides=[*overrides, *extra])
+
+    @property
+    def controls(self) -> dict[str, list[str]]:
+        return dict(self.raw.get("controls") or {})
 
     @property
     def seeds(self) -> list[int]:
@@ -89,8 +103,16 @@ def load_recipe(path: str | Path = RECIPE) -> Recipe:
                                                            for s in seeds):
         raise ConfigError(f"recipe {str(path)!r}: seeds must be a non-empty list of integers, got {seeds!r}")
     recipe = Recipe(path=path, raw=raw, sha256=hashlib.sha256(text.encode()).hexdigest())
+    controls = raw.get("controls") or {}
+    if not isinstance(controls, dict) or not all(
+            isinstance(k, str) and isinstance(v, list) and v and all(isinstance(o, str) for o in v)
+            for k, v in controls.items()):
+        raise ConfigError(f"recipe {str(path)!r}: controls must map names to non-empty lists of overrides, "
+                          f"got {controls!r}")
     for stage in ("tokenizer", "pretrain", "finetune", *raw["eval"]):
         recipe.config(stage, seed=seeds[0])  # every stage resolves: one-line ConfigError otherwise
+    for name in controls:
+        recipe.config("pretrain", seed=seeds[0], control=name)
     bad = sorted(set(recipe.protocol) - set(PROTOCOL))
     if bad or not all(isinstance(v, int) and v > 0 for v in recipe.protocol.values()):
         raise ConfigError(f"recipe {str(path)!r}: protocol takes positive integers for {sorted(PROTOCOL)}, "
@@ -111,13 +133,14 @@ def departure_texts(ids: list[str]) -> list[dict]:
 class Paths:
     """Where each stage of one seed lives (runs under the recipe's `runs_dir`)."""
 
-    def __init__(self, recipe: Recipe, seed: int, results: Path):
+    def __init__(self, recipe: Recipe, seed: int, results: Path, control: str | None = None):
         cfg = recipe.config("tokenizer")
         self.data = cfg.path(cfg.data_dir)
         runs = cfg.path(cfg.runs_dir)
         self.tokenizer, self.latents = runs / "tokenizer", runs / "latents"
-        self.pretrain, self.finetune = runs / f"seed{seed}" / "pretrain", runs / f"seed{seed}" / "finetune"
-        self.results = results / "dynamics" / cfg.profile / "golden" / f"seed{seed}"
+        name = f"seed{seed}" if control is None else f"seed{seed}-{control}"
+        self.pretrain, self.finetune = runs / name / "pretrain", runs / name / "finetune"
+        self.results = results / "dynamics" / cfg.profile / "golden" / name
 
 
 def _log(msg: str) -> None:
@@ -152,16 +175,16 @@ def shared_stages(recipe: Recipe) -> Paths:
     return paths
 
 
-def train_seed(recipe: Recipe, seed: int, results: Path = Path("results")) -> Paths:
-    """Pretrain then finetune one dynamics seed on the shared stages' latents."""
+def train_seed(recipe: Recipe, seed: int, results: Path = Path("results"), control: str | None = None) -> Paths:
+    """Pretrain then finetune one dynamics seed (of a control, if named) on the shared stages' latents."""
     from dreamer4.train.dynamics import train_dynamics
 
-    paths = Paths(recipe, seed, results)
-    pre_cfg = recipe.config("pretrain", seed=seed)
+    paths = Paths(recipe, seed, results, control)
+    pre_cfg = recipe.config("pretrain", seed=seed, control=control)
     if not _trained(paths.pretrain, pre_cfg):
         _log(f"seed {seed}: pretrain → {paths.pretrain}")
         train_dynamics(pre_cfg, run_dir=paths.pretrain, latents_dir=paths.latents, data_dir=paths.data)
-    fine_cfg = recipe.config("finetune", seed=seed)
+    fine_cfg = recipe.config("finetune", seed=seed, control=control)
     if not _trained(paths.finetune, fine_cfg):
         _log(f"seed {seed}: finetune → {paths.finetune}")
         train_dynamics(fine_cfg, run_dir=paths.finetune, latents_dir=paths.latents, data_dir=paths.data,
@@ -169,14 +192,14 @@ def train_seed(recipe: Recipe, seed: int, results: Path = Path("results")) -> Pa
     return paths
 
 
-def eval_seed(recipe: Recipe, seed: int, paths: Paths) -> dict:
+def eval_seed(recipe: Recipe, seed: int, paths: Paths, control: str | None = None) -> dict:
     """Every domain × eval mode of one seed; returns {"<domain>-<mode>": summary}."""
     from dreamer4.experiments.rollouts import evaluate_dynamics
 
     scores = {}
     for domain in recipe.domains:
         for mode in recipe.raw["eval"]:
-            cfg = recipe.config("finetune", mode, seed=seed, extra=(f"env.domain={domain}",))
+            cfg = recipe.config("finetune", mode, seed=seed, extra=(f"env.domain={domain}",), control=control)
             out = paths.results / f"{domain}-{mode}"
             path = out / "rollouts.json"
             record = json.loads(path.read_text()) if path.is_file() else None
@@ -228,9 +251,15 @@ def export(recipe: Recipe, seed: int, paths: Paths, scores: dict, out: Path) -> 
 
 
 def run(recipe_path: str | Path = RECIPE, seeds: list[int] | None = None, export_to: str | Path | None = None,
-        results: str | Path = "results") -> dict:
-    """`dreamer4 golden train`: shared stages, then each seed (train, eval); export the first."""
+        results: str | Path = "results", control: str | None = None) -> dict:
+    """`dreamer4 golden train`: shared stages, then each seed (train, eval); export the first.
+    `control`: train and score that control of each seed instead (never exported)."""
     recipe = load_recipe(recipe_path)
+    if control is not None and control not in recipe.controls:
+        raise ConfigError(f"recipe {str(recipe.path)!r} has no control {control!r} "
+                          f"(its controls: {sorted(recipe.controls) or 'none'})")
+    if control is not None and export_to is not None:
+        raise ConfigError(f"--control {control} is never exported: drop --export")
     seeds = recipe.seeds[:1] if seeds is None else seeds
     t0 = time.perf_counter()
     shared_stages(recipe)
@@ -238,9 +267,9 @@ def run(recipe_path: str | Path = RECIPE, seeds: list[int] | None = None, export
     out = {}
     for seed in seeds:
         t1 = time.perf_counter()
-        paths = train_seed(recipe, seed, Path(results))
-        out[seed] = eval_seed(recipe, seed, paths)
-        _log(f"seed {seed}: trained and scored in {time.perf_counter() - t1:.0f}s: " + "; ".join(
+        paths = train_seed(recipe, seed, Path(results), control)
+        out[seed] = eval_seed(recipe, seed, paths, control)
+        _log(f"seed {seed}{'' if control is None else ' ' + control}: trained and scored in {time.perf_counter() - t1:.0f}s: " + "; ".join(
             f"{k} {v['psnr']:.2f} dB vs copy {v['copy_psnr']:.2f} (gain {v['psnr_gain_db']:+.2f} "
             f"[{v['psnr_gain_ci95'][0]:+.2f}, {v['psnr_gain_ci95'][1]:+.2f}])" for k, v in out[seed].items()))
         if export_to is not None and seed == seeds[0]:
@@ -259,4 +288,6 @@ def add_parser(sub) -> None:
                    help="dynamics seeds (default: the recipe's first)")
     t.add_argument("--export", default=None, metavar="DIR", help="write the first seed's bundle here")
     t.add_argument("--results", default="results", help="results root (default: %(default)s)")
-    t.set_defaults(func=lambda a: run(a.recipe, a.seeds, a.export, a.results))
+    t.add_argument("--control", default=None, metavar="NAME",
+                   help="train and score the recipe's control NAME of each seed instead (e.g. no_actions)")
+    t.set_defaults(func=lambda a: run(a.recipe, a.seeds, a.export, a.results, a.control))

@@ -61,9 +61,15 @@ def _mse_by_step(pixels: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return (d ** 2).mean(axis=(0, 2, 3, 4))  # (H,)
 
 
+def with_actions(cfg: Config) -> bool:
+    """Whether the model is given the recorded actions: not when it trained with every label hidden
+    (`loader.action_label_frac = 0`, the no-action control), whose action embeddings never learned."""
+    return cfg.loader.action_label_frac > 0
+
+
 def continuation_check(model, tok, cfg: Config, win, batch: int) -> dict:
     t0 = time.perf_counter()
-    gen = generate_pixels(model, tok, cfg, win, batch=batch, seed=cfg.seed)
+    gen = generate_pixels(model, tok, cfg, win, batch=batch, seed=cfg.seed, actions=with_actions(cfg))
     gen_s = time.perf_counter() - t0
     truth = win.image[:, win.context:]
     copy = np.repeat(win.image[:, win.context - 1:win.context], win.horizon, axis=1)
@@ -76,6 +82,7 @@ def continuation_check(model, tok, cfg: Config, win, batch: int) -> dict:
     exact = (copy == truth).all(axis=(2, 3, 4)).any(axis=1)  # (N,) some copied frame is exact
     rest_mean, rest_ci = _bootstrap_mean(gap[~exact], cfg.seed) if (~exact).any() else (None, None)
     return {"windows": len(win.ids), "context": win.context, "horizon": win.horizon, "generate_s": gen_s,
+            "actions": with_actions(cfg),
             "model": model_s, "copy_last_frame": copy_s,
             "tokenizer_ceiling": {k: ceiling[k] for k in ("psnr", "ssim", "psnr_by_step", "ssim_by_step")},
             "psnr_gain_db": mean, "psnr_gain_ci95": ci,
@@ -93,7 +100,7 @@ def _bootstrap_mean(x: np.ndarray, seed: int, resamples: int = 1000) -> tuple[fl
 
 def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> dict:
     t0 = time.perf_counter()
-    gen = generate_pixels(model, tok, cfg, win, batch=batch, seed=cfg.seed + 1000)
+    gen = generate_pixels(model, tok, cfg, win, batch=batch, seed=cfg.seed + 1000, actions=with_actions(cfg))
     gen_s = time.perf_counter() - t0
     truth = win.image[:, win.context:]
     mse = _mse_by_step(gen, truth)
