@@ -27,6 +27,22 @@ def test_bounded_error_rules():
     assert r["mse_second_quarter"] == pytest.approx(np.mean(plateau[4:8]))
 
 
+def test_strip_puts_recorded_above_generated_with_a_blank_under_the_context_frame():
+    import io
+
+    from PIL import Image
+
+    from dreamer4.experiments.rollouts import STRIP_SCALE, strip_png
+    rec = np.zeros((2, 3, 4, 5, 3), np.uint8)  # 2 windows, context frame + 2 recorded frames, 4×5 pixels
+    rec[1, 2] = 7
+    gen = np.full((2, 2, 4, 5, 3), 9, np.uint8)
+    img = np.asarray(Image.open(io.BytesIO(strip_png(rec, gen))))[::STRIP_SCALE, ::STRIP_SCALE]
+    assert img.shape == (2 * 2 * 4, 3 * 5, 3)
+    assert (img[8:12, 10:15] == 7).all()  # window 1, recorded row, third cell
+    assert (img[12:16, :5] == 255).all() and (img[12:16, 5:] == 9).all()  # its generated row
+    assert (img[:4] == 0).all()
+
+
 def test_a_collapse_to_the_mean_image_is_not_bounded():
     """A blur to the data's mean frame has a low, flat MSE — the collapse criterion catches it."""
     from dreamer4.experiments.rollouts import COLLAPSE_FACTOR, frame_statistics
@@ -107,6 +123,12 @@ def test_evaluate_dynamics_end_to_end(pipeline):
     assert saved["config_hash"] == r["config_hash"] and "git_commit" in saved["provenance"]
     md = (root / "out" / "rollouts.md").read_text()
     assert "copy last context frame" in md and "8-frame rollouts" in md
+    from PIL import Image
+    h, w = win.image.shape[2:4]
+    strip = np.asarray(Image.open(root / "out" / "openl.png"))  # 3 windows × (recorded, generated), 1 + 3 cells, ×2
+    assert strip.shape == (3 * 2 * h * 2, 4 * w * 2, 3)
+    assert (strip[:h * 2:2, :w * 2:2] == win.image[0, 1]).all()  # first cell: the last context frame
+    assert Image.open(root / "out" / "long.png").size[1] == 2 * h * 2  # one window, two rows
     # same seed, same machine → same numbers
     again = evaluate_dynamics(cfg, **dirs, out=root / "out2", **proto)
     assert again["continuation"]["model"] == c["model"] and again["long_rollout"]["mse_by_step"] == lr["mse_by_step"]

@@ -21,7 +21,8 @@ dynamics}`, latent cache `runs/<profile>/latents`):
    ≥ `COLLAPSE_FACTOR` × the recorded frames' (`frame_statistics`).
 
 Results: `results/dynamics/<profile>/rollouts.{json,md}` (run_record provenance, the checkpoints'
-hashes, per-step curves), written atomically.
+hashes, per-step curves) and two frame strips (`strip_png`): `openl.png`, recorded above generated for
+`STRIP_WINDOWS` continuation windows, and `long.png`, one long rollout every L/16 frames; written atomically.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import torch
 from dreamer4.config import Config, ConfigError
 from dreamer4.experiments.windows import generate_pixels, holdout_windows, tokenizer_ceiling
 from dreamer4.records import run_record
-from dreamer4.io import atomic_write_json, atomic_write_text
+from dreamer4.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 UNRELATED_FACTOR = 1.25
 PLATEAU_FACTOR = 1.5
@@ -67,7 +68,8 @@ def with_actions(cfg: Config) -> bool:
     return cfg.loader.action_label_frac > 0
 
 
-def continuation_check(model, tok, cfg: Config, win, batch: int) -> dict:
+def continuation_check(model, tok, cfg: Config, win, batch: int) -> tuple[dict, np.ndarray]:
+    """The record and the generated frames (N, H, h, w, 3) uint8."""
     t0 = time.perf_counter()
     gen = generate_pixels(model, tok, cfg, win, batch=batch, seed=cfg.seed, actions=with_actions(cfg))
     gen_s = time.perf_counter() - t0
@@ -88,7 +90,7 @@ def continuation_check(model, tok, cfg: Config, win, batch: int) -> dict:
             "psnr_gain_db": mean, "psnr_gain_ci95": ci,
             "windows_model_better": int((gap > 0).sum()), "beats_copy_last_frame": bool(ci[0] > 0),
             "post_hoc": {"psnr_gain_median_db": float(np.median(gap)), "windows_copy_exact": int(exact.sum()),
-                         "psnr_gain_db_without_exact": rest_mean, "psnr_gain_ci95_without_exact": rest_ci}}
+                         "psnr_gain_db_without_exact": rest_mean, "psnr_gain_ci95_without_exact": rest_ci}}, gen
 
 
 def _bootstrap_mean(x: np.ndarray, seed: int, resamples: int = 1000) -> tuple[float, list[float]]:
@@ -98,7 +100,8 @@ def _bootstrap_mean(x: np.ndarray, seed: int, resamples: int = 1000) -> tuple[fl
     return float(x.mean()), [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
 
 
-def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> dict:
+def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> tuple[dict, np.ndarray]:
+    """The record and the generated frames (N, L, h, w, 3) uint8."""
     t0 = time.perf_counter()
     gen = generate_pixels(model, tok, cfg, win, batch=batch, seed=cfg.seed + 1000, actions=with_actions(cfg))
     gen_s = time.perf_counter() - t0
@@ -109,7 +112,7 @@ def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> dict:
     stats = {"generated": frame_statistics(gen[:, -q:]), "recorded": frame_statistics(truth[:, -q:])}
     return {"windows": len(win.ids), "context": win.context, "generate_s": gen_s,
             "pixel_mean_last_quarter": float(gen[:, -q:].mean() / 255.0),
-            "pixel_mean_truth": float(truth.mean() / 255.0), **bounded_error(mse, unrelated, stats)}
+            "pixel_mean_truth": float(truth.mean() / 255.0), **bounded_error(mse, unrelated, stats)}, gen
 
 
 def frame_statistics(frames: np.ndarray) -> dict:
@@ -172,10 +175,10 @@ def evaluate_dynamics(cfg: Config, tokenizer_dir: Path | None = None, dynamics_d
     ds = Dataset.open(data_dir)
     domain = [cfg.env.domain]
     t0 = time.perf_counter()
-    cont = continuation_check(model, tok, cfg, holdout_windows(ds, latents_dir, domain, windows, context, horizon),
-                              batch)
-    long = long_rollout_check(model, tok, cfg, holdout_windows(ds, latents_dir, domain, long_windows, context,
-                                                               long_frames), batch)
+    cont_win = holdout_windows(ds, latents_dir, domain, windows, context, horizon)
+    cont, cont_gen = continuation_check(model, tok, cfg, cont_win, batch)
+    long_win = holdout_windows(ds, latents_dir, domain, long_windows, context, long_frames)
+    long, long_gen = long_rollout_check(model, tok, cfg, long_win, batch)
     ckpt = dynamics_dir / "checkpoints" / "last.pt"
     dyn_results = dynamics_dir / "results.json"
     import json
@@ -188,7 +191,34 @@ def evaluate_dynamics(cfg: Config, tokenizer_dir: Path | None = None, dynamics_d
               "continuation": cont, "long_rollout": long, "eval_s": time.perf_counter() - t0}
     atomic_write_json(out / "rollouts.json", record)
     atomic_write_text(out / "rollouts.md", render(record))
+    pick = np.linspace(0, len(cont_win.ids) - 1, min(STRIP_WINDOWS, len(cont_win.ids))).round().astype(int)
+    atomic_write_bytes(out / "openl.png", strip_png(cont_win.image[pick, context - 1:], cont_gen[pick]))
+    every = max(long_frames // 16, 1)
+    atomic_write_bytes(out / "long.png", strip_png(long_win.image[:1, context - 1::every],
+                                                   long_gen[:1, every - 1::every]))
     return record
+
+
+STRIP_WINDOWS = 4  # open-loop strip: windows spread evenly over the continuation windows
+STRIP_SCALE = 2  # nearest-neighbour upscaling of every frame in the strips
+
+
+def strip_png(recorded: np.ndarray, generated: np.ndarray) -> bytes:
+    """PNG of a frame strip: per window a recorded row (the last context frame, then the recorded frames)
+    above a generated row (a blank cell under the context frame, then the generated frames).
+    recorded (N, 1 + L, h, w, 3), generated (N, L, h, w, 3) uint8."""
+    import io
+
+    from PIL import Image
+
+    n, cells, h, w, _ = recorded.shape
+    blank = np.full((n, 1, h, w, 3), 255, np.uint8)
+    rows = np.stack([recorded, np.concatenate([blank, generated[:, :cells - 1]], axis=1)], axis=1)  # (N, 2, C, h, w, 3)
+    grid = rows.transpose(0, 1, 3, 2, 4, 5).reshape(n * 2 * h, cells * w, 3)
+    grid = grid.repeat(STRIP_SCALE, axis=0).repeat(STRIP_SCALE, axis=1)
+    buf = io.BytesIO()
+    Image.fromarray(grid).save(buf, format="PNG")
+    return buf.getvalue()
 
 
 def render(r: dict) -> str:
@@ -208,7 +238,7 @@ def render(r: dict) -> str:
         + f", context signal {r['context_signal']}. Evaluation took {r['eval_s']:.0f} s.",
         "",
         f"## {c['horizon']}-frame continuations ({c['windows']} holdout windows, {c['context']} context frames, "
-        "recorded actions)",
+        + ("recorded actions)" if c.get("actions", True) else "no actions: the model never saw a label)"),
         "",
         "| frames | PSNR (dB) | SSIM |",
         "|---|---|---|",
