@@ -100,6 +100,35 @@ def spatial_blocks(spatial_tokens: int, latent_tokens: int, latent_grid: tuple[i
     return min(fits, key=lambda b: (abs(b[0] - b[1]), b[0]))
 
 
+@dataclasses.dataclass(frozen=True)
+class LatentTokens:
+    """Latents (B, T, N_b, D_b) ↔ spatial tokens (B, T, N_z, C): the flat reshape, or grid blocks
+    (module docstring). Static sizes only, so the streaming pass can compile it (`_StreamIO`)."""
+
+    latent_tokens: int
+    latent_dim: int
+    spatial_tokens: int
+    channels: int
+    latent_grid: tuple[int, int] | None
+    blocks: tuple[int, int] | None
+
+    def to_tokens(self, z: Tensor) -> Tensor:
+        B, T = z.shape[:2]
+        if self.blocks is None:
+            return z.reshape(B, T, self.spatial_tokens, self.channels)
+        (gh, gw), (bh, bw) = self.latent_grid, self.blocks
+        z = z.reshape(B, T, gh // bh, bh, gw // bw, bw, self.latent_dim).permute(0, 1, 2, 4, 3, 5, 6)
+        return z.reshape(B, T, self.spatial_tokens, self.channels)
+
+    def from_tokens(self, x: Tensor) -> Tensor:
+        B, T = x.shape[:2]
+        if self.blocks is None:
+            return x.reshape(B, T, self.latent_tokens, self.latent_dim)
+        (gh, gw), (bh, bw) = self.latent_grid, self.blocks
+        x = x.reshape(B, T, gh // bh, gw // bw, bh, bw, self.latent_dim).permute(0, 1, 2, 4, 3, 5, 6)
+        return x.reshape(B, T, self.latent_tokens, self.latent_dim)
+
+
 class DynamicsModel(nn.Module):
     """f_θ(z_τ, τ, d, a) → per-spatial-token prediction. Arguments = `DynamicsConfig` fields plus
     the tokenizer's bottleneck shape and K_max (`from_config` fills them from a `Config`)."""
@@ -136,6 +165,9 @@ class DynamicsModel(nn.Module):
         token_grid = None if self.blocks is None else (latent_grid[0] // self.blocks[0],
                                                        latent_grid[1] // self.blocks[1])
         self.latent_grid = latent_grid
+        self.token_map = LatentTokens(latent_tokens, latent_dim, spatial_tokens, self.channels,
+                                    None if latent_grid is None else tuple(latent_grid),
+                                    None if self.blocks is None else tuple(self.blocks))
         self.registers, self.action_tokens, self.agent_tokens = registers, action_tokens, agent_tokens
         self.space = get_action_space(action_space)
         D = self.width = transformer.width
@@ -189,21 +221,11 @@ class DynamicsModel(nn.Module):
 
     def to_tokens(self, z: Tensor) -> Tensor:
         """(B, T, N_b, D_b) → (B, T, N_z, C): the flat reshape, or grid blocks (module docstring)."""
-        B, T = z.shape[:2]
-        if self.blocks is None:
-            return z.reshape(B, T, self.spatial_tokens, self.channels)
-        (gh, gw), (bh, bw) = self.latent_grid, self.blocks
-        z = z.reshape(B, T, gh // bh, bh, gw // bw, bw, self.latent_dim).permute(0, 1, 2, 4, 3, 5, 6)
-        return z.reshape(B, T, self.spatial_tokens, self.channels)
+        return self.token_map.to_tokens(z)
 
     def from_tokens(self, x: Tensor) -> Tensor:
         """The inverse of `to_tokens`."""
-        B, T = x.shape[:2]
-        if self.blocks is None:
-            return x.reshape(B, T, self.latent_tokens, self.latent_dim)
-        (gh, gw), (bh, bw) = self.latent_grid, self.blocks
-        x = x.reshape(B, T, gh // bh, gw // bw, bh, bw, self.latent_dim).permute(0, 1, 2, 4, 3, 5, 6)
-        return x.reshape(B, T, self.latent_tokens, self.latent_dim)
+        return self.token_map.from_tokens(x)
 
     # ----------------------------------------------------------------------- indices
 
@@ -361,9 +383,9 @@ class DynamicsModel(nn.Module):
     def init_cache(self, batch_size: int) -> KVCache:
         return self.transformer.init_cache(batch_size)
 
-    def stream(self, batch_size: int, compile: bool = False) -> DynamicsStream:
+    def stream(self, batch_size: int, compile: bool = False, defer: bool = False) -> DynamicsStream:
         """One-frame passes at a fixed batch with a ring-buffer cache (`DynamicsStream`)."""
-        return DynamicsStream(self, batch_size, compile)
+        return DynamicsStream(self, batch_size, compile, defer)
 
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -371,6 +393,36 @@ class DynamicsModel(nn.Module):
     @property
     def tokens_per_frame(self) -> int:
         return self.layout.size
+
+
+@dataclasses.dataclass(frozen=True)
+class _StreamIO:
+    """`DynamicsStream`'s embedding and read-out as pure functions of a frame (z_τ (B, 1, N_b, D_b),
+    action tokens (B, S_a, D), shortcut token (1, 1, D)) and the weights (`consts`): the
+    `StreamingPass` embed / head, compiled with the layer stack. Static fields only, so equal
+    architectures share one compiled graph."""
+
+    latents: LatentTokens
+    registers: bool
+    agent: bool
+
+    def embed(self, frame: tuple, consts: dict) -> Tensor:
+        """→ the frame's tokens (B, S, D): action, shortcut, registers, spatial, agent (the layout's order)."""
+        z, action, shortcut = frame
+        B = z.shape[0]
+        spatial = torch.nn.functional.linear(self.latents.to_tokens(z)[:, 0].to(consts["bias"].dtype),
+                                             consts["w_in"]) + consts["bias"]
+        parts = [action, shortcut.expand(B, 1, -1)]
+        if self.registers:
+            parts.append(consts["registers"].expand(B, -1, -1))
+        parts.append(spatial)
+        if self.agent:
+            parts.append(consts["agent"].expand(B, -1, -1))
+        return torch.cat(parts, dim=1)
+
+    def head(self, h: Tensor, frame: tuple, consts: dict) -> Tensor:
+        """Final-normed spatial outputs (B, N_z, D) → prediction (B, 1, N_b, D_b)."""
+        return self.latents.from_tokens(torch.nn.functional.linear(h, consts["w_out"], consts["b_out"])[:, None])
 
 
 class DynamicsStream:
@@ -382,18 +434,22 @@ class DynamicsStream:
     Per frame `begin(action, mask)` encodes the action once (it is the same for the K + 1 passes);
     each (τ, d) pair's shortcut token is embedded once and reused, keyed on the parameters' versions,
     as are the spatial input bias and position embedding: weights changed in place are picked up at the
-    next `begin`. Agent tokens, if the model has a slot, enter as their learned initial value (their
-    outputs are not computed); single images are not streamed.
+    next `begin`. The embedding of z_τ and the read-out run inside the pass (`_StreamIO`: compiled with
+    it). Agent tokens, if the model has a slot, enter as their learned initial value (their outputs are
+    not computed); single images are not streamed. `defer=True`: `defer(z, tau, d)` keeps a frame with
+    its pass fused into the next read pass (`StreamingPass.defer`).
     """
 
-    def __init__(self, model: DynamicsModel, batch_size: int, compile: bool = False):
+    def __init__(self, model: DynamicsModel, batch_size: int, compile: bool = False, defer: bool = False):
         self.model, self.batch_size = model, batch_size
         self.device, dtype = model.spatial_pos.device, model.spatial_pos.dtype
+        io = _StreamIO(model.token_map, bool(model.registers), bool(model.agent_tokens))
         self.pass_ = StreamingPass(model.transformer, model.layout, batch_size, model._slices["spatial"],
-                                   self.device, dtype, compile)
+                                   self.device, dtype, compile, defer, embed=io.embed, head=io.head)
         self._memo: dict = {}
         self._key = None
         self._action = None
+        self._consts: dict | None = None
 
     @property
     def cache(self):
@@ -401,7 +457,7 @@ class DynamicsStream:
 
     @property
     def frames(self) -> int:
-        """Frames written so far."""
+        """Frames written so far (a deferred one included)."""
         return self.pass_.cache.pos
 
     def reset(self) -> None:
@@ -415,6 +471,10 @@ class DynamicsStream:
         if key != self._key:
             self._memo = {"spatial_bias": m.spatial_in.bias + m.spatial_pos}
             self._key = key
+        # the weights the pass's embedding and read-out read (by reference: in-place updates are seen)
+        self._consts = {"w_in": m.spatial_in.weight, "bias": self._memo["spatial_bias"],
+                        "registers": m.register_tokens, "agent": m.agent_tokens_init,
+                        "w_out": m.spatial_out.weight, "b_out": m.spatial_out.bias}
 
     def begin(self, action: ActionValue | None, action_mask: Tensor | None) -> None:
         """Start a frame: encode its action ((B, 1, …) values, as `DynamicsModel.forward` takes them)."""
@@ -437,31 +497,39 @@ class DynamicsStream:
             self._memo[key] = torch.full((self.batch_size, 1), value, device=self.device)
         return self._memo[key]
 
-    def __call__(self, z: Tensor, tau: float, d: float, write: bool = False, output: bool = True) -> Tensor | None:
-        """z_τ (B, 1, N_b, D_b) at signal level τ and step d (floats on the K_max grid) → prediction
-        (B, 1, N_b, D_b), or None with `output=False` (a pass that only writes the cache)."""
+    def _frame(self, z: Tensor, tau: float, d: float) -> tuple:
+        """What the pass embeds (`_StreamIO.embed`): z_τ with this frame's action and (τ, d) tokens."""
         if self._action is None:
             raise RuntimeError("call begin(action, mask) before a pass")
         m, B = self.model, self.batch_size
         if z.shape != (B, 1, m.latent_tokens, m.latent_dim):
             raise ValueError(f"z must be (B={B}, 1, N_b={m.latent_tokens}, D_b={m.latent_dim}), got {tuple(z.shape)}")
-        dtype = m.spatial_pos.dtype
-        spatial = torch.nn.functional.linear(m.to_tokens(z)[:, 0].to(dtype), m.spatial_in.weight) \
-            + self._memo["spatial_bias"]
-        parts = [self._action, self._shortcut(tau, d).expand(B, 1, -1)]
-        if m.registers:
-            parts.append(m.register_tokens.expand(B, -1, -1))
-        parts.append(spatial)
-        if m.agent_tokens:
-            parts.append(m.agent_tokens_init.expand(B, -1, -1))
+        return z, self._action, self._shortcut(tau, d)
+
+    def __call__(self, z: Tensor, tau: float, d: float, write: bool = False, output: bool = True) -> Tensor | None:
+        """z_τ (B, 1, N_b, D_b) at signal level τ and step d (floats on the K_max grid) → prediction
+        (B, 1, N_b, D_b), or None with `output=False` (a pass that only writes the cache)."""
+        m = self.model
+        frame = self._frame(z, tau, d)
         skip = None
         if m.context_skip:  # before the pass: the skip reads the last frame written so far
             if output:
                 skip = m._context_skip(z, self._levels(tau), None, self.pass_.cache, write)
             else:
                 self.pass_.cache.last_input = (z, self._levels(tau))
-        h = self.pass_(torch.cat(parts, dim=1), write, output)
-        if h is None:
+        pred = self.pass_(frame, write, output, self._consts)
+        if pred is None:
             return None
-        pred = m.from_tokens(torch.nn.functional.linear(h, m.spatial_out.weight, m.spatial_out.bias)[:, None])
         return pred if skip is None else pred + skip.to(pred.dtype)
+
+    def defer(self, z: Tensor, tau: float, d: float) -> None:
+        """Keep the frame z_τ — as `self(z, tau, d, write=True, output=False)` — with its pass fused
+        into the next read pass (`StreamingPass.defer`; the stream must be made with `defer=True`)."""
+        frame = self._frame(z, tau, d)
+        if self.model.context_skip:
+            self.pass_.cache.last_input = (z, self._levels(tau))
+        self.pass_.defer(frame, self._consts)
+
+    def flush(self) -> None:
+        """Run a deferred write now (`StreamingPass.flush`)."""
+        self.pass_.flush()

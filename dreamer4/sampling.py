@@ -8,7 +8,9 @@ Frame after frame, at batch B (1 for interactive use):
    objective's parameterization.
 2. The finished frame is corrupted to the context signal level τ_ctx with fresh noise,
    z_ctx = (1 − τ_ctx)·ε + τ_ctx·z, and written to the cache in one more pass (`write=True`).
-   So a frame costs exactly K + 1 passes, each over one frame of tokens.
+   So a frame costs exactly K + 1 passes, each over one frame of tokens — on the fast path at batch 1
+   the write pass is deferred into the next frame's first pass (one pass over both frames, the same
+   math: `dreamer4.nn.stream`, "Deferred writes"), so K passes, one of them over two frames.
 3. The next action comes from a callback `policy(frame_latent, t) -> action`, given the frame
    just made, or from a fixed action sequence; it conditions the next frame (the action stored at
    step t is the one that led to frame t, `dreamer4.actions`).
@@ -36,7 +38,8 @@ Notable choices
 - Two paths, the same frames up to float rounding (both tested against `generate_uncached`):
   the fast path (default, `sampling.fast`) streams on a `DynamicsStream` — one-frame passes on a
   ring-buffer KV cache with folded QK-norm/RoPE tables and only the spatial outputs computed
-  (`dreamer4.nn.stream`), context frames written one by one — and at batch 1 runs it through
+  (`dreamer4.nn.stream`), context frames written one by one — and at batch 1 defers each frame's
+  cache write into the next frame's first pass (`_defer`; `flush` runs a held one) and runs it through
   `torch.compile` (`sampling.compile`; one-off cost per architecture and process, a warning and the
   eager fast path where compiling fails). `sampling.fast=false` (or `fast=False`) is the eager
   reference path on `DynamicsModel.forward` with a `KVCache`; models the fast path does not serve
@@ -223,9 +226,11 @@ class InteractiveSampler:
         self.batch_size, self.frames = batch_size, 0
         if self._use_fast():
             compile = self.compile and batch_size == 1
+            defer = self._defer(batch_size)
             st = self.stream
-            if st is None or (st.batch_size, st.pass_.compile_requested) != (batch_size, compile):
-                self.stream = self.model.stream(batch_size, compile)
+            if st is None or (st.batch_size, st.pass_.compile_requested, st.pass_.defers) != \
+                    (batch_size, compile, defer):
+                self.stream = self.model.stream(batch_size, compile, defer)
             self.stream.reset()
             self.cache = self.stream.cache
         else:
@@ -273,7 +278,9 @@ class InteractiveSampler:
     def step(self, action=None, generator: torch.Generator | None = None) -> Tensor:
         """Generate the next frame conditioned on `action` (an int, a (B,)-leading tensor or a dict per
         component, as a policy returns it; None = unlabeled); returns its clean latent
-        (B, 1, N_b, D_b). Exactly K read-only passes + 1 write pass."""
+        (B, 1, N_b, D_b). Exactly K read-only passes + 1 write pass; on a deferring fast stream
+        (batch 1) the write pass runs with the next frame's first read pass, as one two-frame pass
+        (or at `flush`), so the ring lags by this frame until then."""
         if self.cache is None:
             raise RuntimeError("call reset() before step()")
         B = self.batch_size
@@ -303,9 +310,28 @@ class InteractiveSampler:
             out = st(z, tau, self.d_cond)
             z = z + self.d * self.par.to_v(out, z, st._levels(tau))
         z_ctx = corrupt(z, self._noise(B, generator, z.device), st._levels(self.context_signal))
-        st(z_ctx, self.context_signal, self.d_min, write=True, output=False)
+        if st.pass_.defers:  # its pass runs with the next frame's first one (or at `flush`)
+            st.defer(z_ctx, self.context_signal, self.d_min)
+        else:
+            st(z_ctx, self.context_signal, self.d_min, write=True, output=False)
         self.frames += 1
         return z
+
+    @staticmethod
+    def _defer(batch_size: int) -> bool:
+        """Whether the fast path defers each frame's cache write into the next frame's first pass
+        (`DynamicsStream.defer`: K passes per frame instead of K + 1, one of them over two frames).
+        At batch 1 — interactive streaming, where a frame's latency is what counts — it does; batched
+        streams (evaluation rollouts) keep K + 1 one-frame passes, bit for bit as before deferral
+        (the quality gate's stored frames are batched)."""
+        return batch_size == 1
+
+    @torch.inference_mode()
+    def flush(self) -> None:
+        """Run the last frame's deferred cache write now, so the ring holds every frame made so far
+        (the fast path otherwise runs it with the next frame's first pass); nothing to do elsewhere."""
+        if self.stream is not None:
+            self.stream.flush()
 
     # ----------------------------------------------------------------------- rollouts
 

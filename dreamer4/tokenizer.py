@@ -57,6 +57,15 @@ def to_uint8(frames: torch.Tensor) -> torch.Tensor:
     return (frames.detach().float().clamp(0, 1) * 255.0).round().to(torch.uint8)
 
 
+def unpatchify(patches: torch.Tensor, grid: tuple[int, int], patch: int, height: int, width: int) -> torch.Tensor:
+    """(B, T, P, p·p·3) in [-1, 1] → (B, T, h, W, 3) in [0, 1], padding cropped (`Tokenizer.unpatchify`)."""
+    B, T = patches.shape[:2]
+    (gh, gw), p = grid, patch
+    x = patches.reshape(B, T, gh, gw, p, p, 3).permute(0, 1, 2, 4, 3, 5, 6)
+    x = x.reshape(B, T, gh * p, gw * p, 3)[:, :, :height, :width]
+    return x * 0.5 + 0.5
+
+
 def patch_grid(cfg: TokenizerConfig) -> tuple[int, int]:
     """(rows, cols) of the patch grid of the padded frame."""
     p = cfg.patch
@@ -137,11 +146,7 @@ class Tokenizer(nn.Module):
 
     def unpatchify(self, patches: torch.Tensor) -> torch.Tensor:
         """(B, T, P, p·p·3) in [-1, 1] → (B, T, h, W, 3) in [0, 1], padding cropped."""
-        B, T = patches.shape[:2]
-        (gh, gw), p = self.grid, self.cfg.patch
-        x = patches.reshape(B, T, gh, gw, p, p, 3).permute(0, 1, 2, 4, 3, 5, 6)
-        x = x.reshape(B, T, gh * p, gw * p, 3)[:, :, : self.height, : self.width]
-        return x * 0.5 + 0.5
+        return unpatchify(patches, self.grid, self.cfg.patch, self.height, self.width)
 
     # ----------------------------------------------------------------------- encoder
 
@@ -249,17 +254,48 @@ class Tokenizer(nn.Module):
                 + self.decoder.flops_per_token(Sd, frames) * Sd + linear)
 
 
+@dataclasses.dataclass(frozen=True)
+class _DecodeIO:
+    """`DecodeStream`'s embedding and read-out as pure functions of a frame's z (B, N, Db) and the
+    weights (`consts`): the `StreamingPass` embed / head, compiled with the decoder's layers (as
+    `Tokenizer._decoder_tokens` and `_pixels`, one frame). Static fields only."""
+
+    aligned: bool
+    grid: tuple[int, int]
+    patch: int
+    height: int
+    width: int
+
+    def embed(self, z: torch.Tensor, consts: dict) -> torch.Tensor:
+        """→ decoder tokens (B, N + P, Dd): the latents, then the read-outs (from their latent when aligned)."""
+        lat = torch.nn.functional.linear(z, consts["w_in"], consts["b_in"])
+        lat = lat + consts["pos"].to(lat.dtype)
+        readout = consts["readout"].to(lat.dtype).expand(z.shape[0], -1, -1)
+        if self.aligned:
+            readout = readout + lat
+        return torch.cat([lat, readout], dim=1)
+
+    def head(self, h: torch.Tensor, z: torch.Tensor, consts: dict) -> torch.Tensor:
+        """Final-normed read-outs (B, P, Dd) → frame (B, h, W, 3)."""
+        patches = torch.nn.functional.linear(h, consts["w_px"], consts["b_px"])
+        return unpatchify(patches[:, None].float(), self.grid, self.patch, self.height, self.width)[:, 0]
+
+
 class DecodeStream:
     """`Tokenizer.decode_step` on a `dreamer4.nn.stream.StreamingPass`: one frame of a fixed batch per
     call, ring-buffer KV cache, and only the read-out tokens computed in the last layer (in a `time` last
-    layer the latents' slots are never read). Equal to `decode_step` up to float summation order.
-    Parameters are read at every call."""
+    layer the latents' slots are never read); the embedding and read-out run inside the pass
+    (`_DecodeIO`: compiled with it). Equal to `decode_step` up to float summation order. Parameters are
+    read at every call."""
 
     def __init__(self, tokenizer: Tokenizer, batch_size: int, compile: bool = False):
         self.tokenizer, self.batch_size = tokenizer, batch_size
         p = tokenizer.latent_pos
+        io = _DecodeIO(tokenizer.aligned, tuple(tokenizer.grid), tokenizer.cfg.patch, tokenizer.height,
+                       tokenizer.width)
         self.pass_ = StreamingPass(tokenizer.decoder, tokenizer.dec_layout, batch_size,
-                                   tokenizer.dec_layout.slice("readout"), p.device, p.dtype, compile)
+                                   tokenizer.dec_layout.slice("readout"), p.device, p.dtype, compile,
+                                   embed=io.embed, head=io.head)
 
     def reset(self) -> None:
         self.pass_.reset()
@@ -268,8 +304,9 @@ class DecodeStream:
         """One frame's z (B, N, Db) after the ones before → frame (B, h, W, 3) (None: `output=False`
         only feeds the cache, e.g. context frames)."""
         tok = self.tokenizer
-        h = self.pass_(tok._decoder_tokens(z[:, None])[:, 0], write=True, output=output)
-        if h is None:
-            return None
-        patches = torch.nn.functional.linear(h, tok.to_pixels.weight, tok.to_pixels.bias)
-        return tok.unpatchify(patches[:, None].float())[:, 0]
+        if z.shape != (self.batch_size, tok.num_latents, tok.bottleneck_dim):
+            raise ValueError(f"z must be (B={self.batch_size}, N={tok.num_latents}, Db={tok.bottleneck_dim}), "
+                             f"got {tuple(z.shape)}")
+        consts = {"w_in": tok.from_bottleneck.weight, "b_in": tok.from_bottleneck.bias, "pos": tok.latent_pos,
+                  "readout": tok.readout_tokens, "w_px": tok.to_pixels.weight, "b_px": tok.to_pixels.bias}
+        return self.pass_(z, write=True, output=output, consts=consts)

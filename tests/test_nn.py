@@ -368,6 +368,41 @@ def test_streaming_pass_equals_full(mode, softcap, outputs):
         assert sp.cache.pos == x.shape[1] and sp.cache.frames == model.context - 1
 
 
+@pytest.mark.parametrize("mode", ["dense", "every4-dense", "every4-time", "every2-time"])
+@pytest.mark.parametrize("softcap", [None, 2.0])
+@pytest.mark.parametrize("outputs", [None, "spatial"])
+def test_deferred_writes_equal_the_full_pass(mode, softcap, outputs):
+    """`defer` (ring of C + 1 slots): a held frame's write runs inside the next read pass, one pass over
+    two frames with a validity mask each, or alone at `flush`, or before a write pass — all == the full
+    pass, through 3 wrap-arounds (T=9 > C=3), with read passes that must leave no trace."""
+    model = make(mode, kv_heads=2, softcap=softcap)
+    lay = dynamics_layout()
+    out = None if outputs is None else lay.slice(outputs)
+    x = torch.randn(2, 9, lay.size, W)
+    with torch.no_grad():
+        full = model(x, lay)[:, :, out or slice(None)]
+        sp = StreamingPass(model, lay, 2, outputs=out, defer=True)
+        assert sp.cache.ring == model.context + 1
+        for t in range(x.shape[1]):
+            if t == 6:  # a write pass while a write is held: the held one runs first, alone
+                assert sp.pending
+                torch.testing.assert_close(sp(x[:, t], write=True), full[:, t], rtol=1e-4, atol=1e-5)
+                assert not sp.pending
+                continue
+            for _ in range(2 if t % 4 else 0):  # denoising-like read passes on other inputs (t = 4: none)
+                sp(torch.randn_like(x[:, t]), write=False)
+                assert not sp.pending
+            torch.testing.assert_close(sp(x[:, t], write=False), full[:, t], rtol=1e-4, atol=1e-5)
+            sp.defer(x[:, t])
+            assert sp.pending and sp.cache.pos == t + 1
+            if t % 3 == 1:
+                sp.flush()
+                assert not sp.pending and sp.cache.pos == t + 1
+        assert sp.cache.pos == x.shape[1] and sp.cache.frames == model.context - 1
+    with pytest.raises(RuntimeError, match="defer=True"):
+        StreamingPass(model, lay, 2).defer(x[:, 0])
+
+
 def test_prune_plan_computes_only_what_is_read():
     # tokenizer decoder (space, time) reading the read-outs: the space layer's queries / MLP run on the
     # read-out rows only, and the time layer never sees the latents' slots

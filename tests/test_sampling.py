@@ -36,7 +36,9 @@ def sampler(model, steps=4, mean=False, fast=True, compile=False, **objective):
 
 class PassCounter:
     """Counts passes, whether each wrote to the cache, and the (τ, d) fed: eager passes through hooks on
-    the model, fast ones by wrapping `DynamicsStream.__call__` (monkeypatch)."""
+    the model, fast ones by wrapping `DynamicsStream.__call__` and `.defer` (a deferred write counts
+    where it is asked for: `test_deferred_writes_fuse_into_the_next_frames_first_pass` counts the
+    transformer passes that run)."""
 
     def __init__(self, model, monkeypatch=None):
         self.writes = []
@@ -52,6 +54,14 @@ class PassCounter:
                 return call(st, z, tau, d, write, output)
 
             monkeypatch.setattr(DynamicsStream, "__call__", counted)
+            defer = DynamicsStream.defer
+
+            def deferred(st, z, tau, d):
+                self.writes.append(True)
+                self.inputs.append((torch.tensor(tau), torch.tensor(d)))
+                return defer(st, z, tau, d)
+
+            monkeypatch.setattr(DynamicsStream, "defer", deferred)
 
     def hook(self, module, args, kwargs):
         self.writes.append(bool(kwargs.get("write", False)))
@@ -218,6 +228,76 @@ def test_streaming_api_matches_generate():
 
 
 # --------------------------------------------------------------------------- fast path
+
+
+def _stack_passes(monkeypatch) -> list:
+    """Frame counts T of the transformer passes the fast path runs (`StreamingPass._pass`)."""
+    runs = []
+    run = stream.StreamingPass._pass
+
+    def counted(sp, spec, frames, consts, pos):
+        runs.append(spec.frames)
+        return run(sp, spec, frames, consts, pos)
+
+    monkeypatch.setattr(stream.StreamingPass, "_pass", counted)
+    return runs
+
+
+@pytest.mark.parametrize("steps", [1, 4])
+def test_deferred_writes_fuse_into_the_next_frames_first_pass(steps, monkeypatch):
+    """At batch 1 a frame's cache write runs inside the next frame's first pass (one two-frame pass):
+    K transformer passes per frame; `flush` runs a held write alone; batched streams keep K + 1."""
+    model = tiny()
+    runs = _stack_passes(monkeypatch)
+    s = sampler(model, steps)
+    s.generate(5, generator=gen())
+    assert s.stream.pass_.defers and s.stream.pass_.pending
+    assert runs == [1] * steps + ([2] + [1] * (steps - 1)) * 4
+    assert s.cache.pos == s.frames == 5  # the window counts the held frame already
+    runs.clear()
+    s.flush()
+    assert runs == [1] and not s.stream.pass_.pending and s.cache.pos == 5
+    s.flush()
+    assert runs == [1]  # nothing held: nothing to run
+    # context frames are written at reset (one by one), the first generated frame then held
+    runs.clear()
+    s.generate(2, context=torch.zeros(1, 2, NB, DB), generator=gen())
+    assert runs == [1, 1] + [1] * steps + [2] + [1] * (steps - 1)
+    runs.clear()
+    s.generate(3, batch_size=2, generator=gen())
+    assert not s.stream.pass_.defers and runs == [1] * (steps + 1) * 3
+
+
+@pytest.mark.parametrize("mode,every,skip", [("dense", 1, False), ("time", 2, False), ("time", 2, True)])
+def test_deferred_stream_equals_one_frame_passes_and_uncached(mode, every, skip):
+    """The deferred stream (ring of C + 1 slots, two-frame passes) == one-frame passes (ring of C) ==
+    recomputing everything, through three wrap-arounds of the ring (11 frames at C = 4), with a flush
+    and a reset while a write is held."""
+    model = tiny(mode, every, context=4, context_skip=skip)
+    s, ref = sampler(model, 2), sampler(model, 2)
+    ref._defer = lambda batch_size: False
+    ctx = torch.rand(1, 2, NB, DB) * 2 - 1
+    # fixed actions: a policy reading the frames' last bits (as above) could pick different actions on
+    # paths that agree to float rounding, over this many frames
+    run = dict(context=ctx, context_action=torch.tensor([[3, 7]]), actions=torch.arange(11)[None] * 5 % 17)
+    a = s.generate(11, generator=gen(5), **run)
+    assert s.stream.pass_.defers and s.cache.ring == 5
+    b = ref.generate(11, generator=gen(5), **run)
+    assert not ref.stream.pass_.defers and ref.cache.ring == 4
+    c = s.generate_uncached(11, generator=gen(5), **run)
+    torch.testing.assert_close(a["z"], b["z"], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(a["z"], c["z"], rtol=1e-4, atol=1e-5)
+    # flushing mid-stream (the held write runs alone) changes nothing; reset drops a held write
+    g = gen(6)
+    s.reset(1, generator=g)
+    frames = [s.step(t % 17, g) for t in range(3)]
+    s.flush()
+    frames += [s.step(t % 17, g) for t in range(3, 7)]
+    torch.testing.assert_close(torch.cat(frames, 1), s.generate(7, actions=torch.arange(7)[None] % 17,
+                                                                generator=gen(6))["z"], rtol=1e-5, atol=1e-6)
+    assert s.stream.pass_.pending
+    again = s.generate(7, actions=torch.arange(7)[None] % 17, generator=gen(6))["z"]
+    torch.testing.assert_close(again, torch.cat(frames, 1), rtol=1e-5, atol=1e-6)
 
 
 class Wrapped(torch.nn.Module):

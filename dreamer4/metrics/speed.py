@@ -1,7 +1,9 @@
 """Speed metrics (DESIGN §8): interactive inference FPS and train-step seconds.
 
 - `interactive_fps`: batch 1, frame after frame with the KV cache (K passes + 1 cache write per
-  frame), each frame decoded to pixels by the tokenizer callback when one is given; after a warm-up
+  frame; on the fast path the write runs inside the next frame's first pass, `InteractiveSampler._defer`,
+  so a steady-state frame carries one write), each frame decoded to pixels by the tokenizer callback
+  when one is given; after a warm-up
   that fills the context window (steady state of the sliding cache); FPS = 1 / median frame time.
   Actions come from a fixed cheap policy so the policy's cost is not measured. It measures whatever
   path the sampler streams on — by default the fast one (`sampling.fast`, compiled at batch 1); the
@@ -100,7 +102,8 @@ def recompute_frame_seconds(sampler: InteractiveSampler, context: int, repeats: 
 
 @torch.inference_mode()
 def cached_frame_seconds(sampler: InteractiveSampler, context: int, repeats: int = 5, warmup: int = 1) -> dict:
-    """Median seconds of one frame with the KV cache holding `context − 1` past frames (no decode)."""
+    """Median seconds of one frame with the KV cache holding `context − 1` past frames (no decode),
+    its cache write included (a deferred one is flushed inside the timing)."""
     model = sampler.model
     device = next(model.parameters()).device
     if context > model.context:
@@ -113,6 +116,7 @@ def cached_frame_seconds(sampler: InteractiveSampler, context: int, repeats: int
         _sync(device)
         t0 = time.perf_counter()
         sampler.step(None, g)
+        sampler.flush()
         _sync(device)
         if r >= warmup:
             times.append(time.perf_counter() - t0)
