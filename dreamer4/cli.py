@@ -19,6 +19,7 @@ import argparse
 import sys
 
 from dreamer4.config import PROFILES, ConfigError, dump_yaml, load_config
+from dreamer4.errors import one_line
 
 
 # (module, class, label) of the project errors, most specific first. Looked up in `sys.modules` rather
@@ -40,11 +41,6 @@ def project_error(e: BaseException) -> str | None:
         if cls is not None and isinstance(e, cls):
             return label
     return None
-
-
-def one_line(e: BaseException) -> str:
-    """An error's message on one line (YAML and torch messages span several)."""
-    return " ".join(line.strip() for line in str(e).splitlines() if line.strip()) or type(e).__name__
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:

@@ -19,28 +19,10 @@ from dreamer4.experiments import quality as Q
 from dreamer4.report.compare import render
 from dreamer4.train.checkpoint import save_checkpoint
 from dreamer4.world_model import export_world_model
+from fakes import PooledFeatures
 
 PROFILE = "smoke"
 FAST = dict(windows=4, fps_repeats=2, fps_frames=2)
-
-
-class PooledFeatures:
-    """8×8 average-pooled clips through a fixed random projection to 64 features."""
-
-    extractor_id = "test:pooled-projection"
-
-    def __init__(self):
-        g = torch.Generator().manual_seed(0)
-        self.model = torch.nn.Linear(16 * 3 * 8 * 8, 64, bias=False)
-        with torch.no_grad():
-            self.model.weight.copy_(torch.randn(64, 16 * 3 * 8 * 8, generator=g) / 40)
-
-    def __call__(self, clips):
-        x = torch.from_numpy(np.ascontiguousarray(clips)).float() / 255.0
-        N, T = x.shape[:2]
-        x = torch.nn.functional.avg_pool2d(x.reshape(N * T, *x.shape[2:]).permute(0, 3, 1, 2), 8)
-        with torch.no_grad():
-            return self.model(x.reshape(N, -1)).double().numpy()
 
 
 def _untrained_runs(root):

@@ -342,6 +342,18 @@ def test_cache_errors():
 # --------------------------------------------------------------------------- fast one-frame passes
 
 
+def _stream_case(mode, softcap, outputs):
+    """A GQA model, its layout, the read-out slice, 9 frames of batch 2 (T > C: the ring wraps) and the
+    full pass's outputs on them."""
+    model = make(mode, kv_heads=2, softcap=softcap)
+    lay = dynamics_layout()
+    out = None if outputs is None else lay.slice(outputs)
+    x = torch.randn(2, 9, lay.size, W)
+    with torch.no_grad():
+        full = model(x, lay)[:, :, out or slice(None)]
+    return model, lay, out, x, full
+
+
 @pytest.mark.parametrize("mode", ["dense", "every4-dense", "every4-time", "every2-time"])
 @pytest.mark.parametrize("softcap", [None, 2.0])
 @pytest.mark.parametrize("outputs", [None, "spatial", "agent"])
@@ -349,12 +361,8 @@ def test_streaming_pass_equals_full(mode, softcap, outputs):
     """`StreamingPass` (ring-buffer cache, one frame per call) == the full pass, through 3 wrap-arounds of
     the ring (T=9 > C=3), with read passes in between that must leave no trace, write-only passes, the
     agent group's isolation masks, GQA, and only the read-out tokens computed."""
-    model = make(mode, kv_heads=2, softcap=softcap)
-    lay = dynamics_layout()
-    out = None if outputs is None else lay.slice(outputs)
-    x = torch.randn(2, 9, lay.size, W)
+    model, lay, out, x, full = _stream_case(mode, softcap, outputs)
     with torch.no_grad():
-        full = model(x, lay)[:, :, out or slice(None)]
         sp = StreamingPass(model, lay, 2, outputs=out)
         for t in range(x.shape[1]):
             for _ in range(2):  # denoising-like read passes on other inputs
@@ -375,12 +383,8 @@ def test_deferred_writes_equal_the_full_pass(mode, softcap, outputs):
     """`defer` (ring of C + 1 slots): a held frame's write runs inside the next read pass, one pass over
     two frames with a validity mask each, or alone at `flush`, or before a write pass — all == the full
     pass, through 3 wrap-arounds (T=9 > C=3), with read passes that must leave no trace."""
-    model = make(mode, kv_heads=2, softcap=softcap)
-    lay = dynamics_layout()
-    out = None if outputs is None else lay.slice(outputs)
-    x = torch.randn(2, 9, lay.size, W)
+    model, lay, out, x, full = _stream_case(mode, softcap, outputs)
     with torch.no_grad():
-        full = model(x, lay)[:, :, out or slice(None)]
         sp = StreamingPass(model, lay, 2, outputs=out, defer=True)
         assert sp.cache.ring == model.context + 1
         for t in range(x.shape[1]):

@@ -247,7 +247,7 @@ def _header(cfg: Config, device: torch.device) -> str:
 
 def run_check(cfg: Config, device: torch.device, verbose: bool = False) -> int:
     """Every stage in order, one line each; 0 if all passed, else 1 (see the module docstring)."""
-    from dreamer4.cli import one_line
+    from dreamer4.errors import one_line
 
     print(_header(cfg, device), flush=True)
     failed: list[str] = []
