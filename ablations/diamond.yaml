@@ -24,10 +24,11 @@ description: >-
 # contractor's data has 16 deaths in 57 train episodes at small). The config defaults keep the old
 # values only because every experiment's config hash covers them.
 base: {agent.reward_items: all, agent.continuation: true, agent.extra_source: random}
-# Per-profile additions to `base` (evaluation settings; the trained agents do not read them).
-# small: the profile's 16 episodes are its quick default; the committed tables use 64.
+# Per-profile additions to `base`. small: the profile's 16 episodes are its quick default; the committed
+# tables use 64. The world-model rows start from the shipped golden small model (checkpoints/small,
+# issue 20 "On the best world model"); every result records the model it used (`world_model`).
 profiles:
-  small: {diamond.episodes: 64}
+  small: {diamond.episodes: 64, diamond.world_model: golden}
 # Training budgets per profile and phase (steps, fixed before the run: results depend on config, seed
 # and code only). small: one seed of every row ≈ 90 min on one core (docs/agent.md "Time").
 # smoke: a few short weaker-player episodes (random play dies after ~170 steps).
