@@ -21,14 +21,15 @@ description: >-
 # reward modelling and RL; only BC (relevant half) and the dynamics loss (uniform half) are restricted.
 # continuation: the continuation head for c_t of eq:val (a departure, docs/departures.md
 # `continuation_head`), with the weaker-player episodes that give it deaths to learn from (the
-# contractor's data has 16 deaths in 57 train episodes at small). The config defaults keep the old
-# values only because every experiment's config hash covers them.
+# contractor's data has 16 deaths in 57 train episodes at small). reward_items is also the config's
+# default (since 2026-12-18), stated here so the rows do not move with it.
 base: {agent.reward_items: all, agent.continuation: true, agent.extra_source: random}
 # Per-profile additions to `base`. small: the profile's 16 episodes are its quick default; the committed
 # tables use 64. The world-model rows start from the shipped golden small model (checkpoints/small,
-# issue 20 "On the best world model"); every result records the model it used (`world_model`).
+# issue 20 "On the best world model"); every result records the model it used (`world_model`). One
+# thread per process (results are bitwise per thread count), so two `--rows` groups share the two cores.
 profiles:
-  small: {diamond.episodes: 64, diamond.world_model: golden}
+  small: {diamond.episodes: 64, diamond.world_model: golden, train.threads: 1}
 # Training budgets per profile and phase (steps, fixed before the run: results depend on config, seed
 # and code only). small: one seed of every row ≈ 90 min on one core (docs/agent.md "Time").
 # smoke: a few short weaker-player episodes (random play dies after ~170 steps).

@@ -308,22 +308,6 @@ departures:
       (dreamer4/config.py).
     switch: imagine.horizon
 
-  - id: reward_items
-    what: The config default trains the reward head on the task-relevant half only; the diamond spec uses the paper's mixture.
-    paper: >-
-      The 50/50 mixture serves behaviour cloning, reward modelling and RL; only BC is restricted to the
-      relevant half and the dynamics loss to the uniform half (sec:control "Implementation", "Data mixture").
-    ours: >-
-      ablations/diamond.yaml (v2) sets `all` for every agent row — the paper's reading (uniform items too,
-      with their random task: mostly zero reward) — and keeps `relevant` as the A/B rows WM+BC / Dreamer 4
-      (reward relevant). The config default stays `relevant` only because every experiment's config hash
-      covers the field (changing it would outdate the cascade's committed results); the mixture routing
-      is tested (tests/test_agent_heads.py). The small-profile A/B has not been run yet.
-    switch: agent.reward_items
-    evidence:
-      - file: docs/agent.md
-        note: 'smoke sizes, 300 steps: predicted reward per step 0.19 with relevant vs 0.12 with all, actual 0.013; small profile (spec v1, relevant): imagined reward 0.41 per step vs ≈ 0.01 recorded'
-
   - id: mtp_indexing
     what: MTP distances are n = 1…L for the policy and n = 0…L−1 for the reward (L terms each).
     paper: Both sums of eq:bcrm run over n = 0…L (L + 1 terms).

@@ -316,9 +316,7 @@ class AgentConfig:
     relevant_frac: float = 0.5  # share of batch items drawn to contain a task event (paper: 50%)
     # Items the reward loss covers: "all" (paper §4.1 "Data mixture": the 50/50 mixture serves reward
     # modelling; only BC and the dynamics loss are restricted) or "relevant" (the A/B: relevant half only).
-    # The default stays "relevant" because every experiment's config hash covers this field (changing
-    # it would outdate the cascade's results); ablations/diamond.yaml sets "all" for the agent rows.
-    reward_items: Literal["relevant", "all"] = "relevant"
+    reward_items: Literal["relevant", "all"] = "all"
     # Continuation head (a departure: the paper does not say how c_t of eq:val is obtained): a Bernoulli
     # "episode continues" head on the agent tokens, trained on the recorded terminations (death:
     # discount 0), giving c_t in the λ-returns and stopping returns after a predicted end. False: c_t ≡ 1.
@@ -731,6 +729,21 @@ ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spat
                              "extra_length": 1000,
                              "continuation_scale": 1.0},
                DiamondConfig: {"world_model": "runs", "calibration_windows": 64}}
+# Agent-side fields that no world-model result reads (tokenizer and dynamics runs, cascade, actgen and
+# golden rows, evaluations), hashed there at a fixed value — the one every such result was stored with
+# — so that changing their default leaves those results current. Agent-side hashes
+# (`config_hash(cfg, agent=True)`: Phase 2 / Phase 3 runs and diamond rows) hash the real value.
+# reward_items: default "relevant" until 2026-12-18, now "all" (issue 20).
+WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant"}}
+
+
+def _sections(d: dict, cls: type, target: type) -> list[dict]:
+    """The sub-dicts of config dict `d` (of a `cls`) that hold a `target` section."""
+    if cls is target:
+        return [d]
+    default = cls()
+    return [d[f.name] for f in dataclasses.fields(cls)
+            if isinstance(getattr(default, f.name), target) and isinstance(d.get(f.name), dict)]
 
 
 def canonical(d: dict, cls: type | None = None) -> dict:
@@ -738,33 +751,28 @@ def canonical(d: dict, cls: type | None = None) -> dict:
     fields dropped, `ADDED_LATER` fields dropped where at their default. Works on the `config` a
     result file stored before a field existed, so old and new results compare equal."""
     cls = cls or Config
-    d, default = copy.deepcopy(d), cls()
-
-    def sections(target):
-        if cls is target:
-            return [d]
-        return [d[f.name] for f in dataclasses.fields(cls)
-                if isinstance(getattr(default, f.name), target) and isinstance(d.get(f.name), dict)]
-
+    d = copy.deepcopy(d)
     for target, keys in EXECUTION_ONLY.items():
-        for sub in sections(target):
+        for sub in _sections(d, cls, target):
             for k in keys:
                 sub.pop(k, None)
     for target, defaults in ADDED_LATER.items():
-        for sub in sections(target):
+        for sub in _sections(d, cls, target):
             for k, value in defaults.items():
                 if k in sub and sub[k] == value:
                     sub.pop(k)
     return d
 
 
-def _hashed(cfg: Any) -> dict:
-    return canonical(to_dict(cfg), type(cfg))
-
-
-def config_hash(cfg: Any) -> str:
-    """Short stable hash of the resolved config (canonical JSON), without `EXECUTION_ONLY` fields."""
-    blob = json.dumps(_hashed(cfg), sort_keys=True, separators=(",", ":"), default=list)
+def config_hash(cfg: Any, *, agent: bool = False) -> str:
+    """Short stable hash of the resolved config (canonical JSON), without `EXECUTION_ONLY` fields.
+    `agent=False` (every world-model result): `WORLD_MODEL_BLIND` fields at their fixed value."""
+    d = canonical(to_dict(cfg), type(cfg))
+    if not agent:
+        for target, pinned in WORLD_MODEL_BLIND.items():
+            for sub in _sections(d, type(cfg), target):
+                sub.update({k: v for k, v in pinned.items() if k in sub})
+    blob = json.dumps(d, sort_keys=True, separators=(",", ":"), default=list)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 

@@ -76,10 +76,11 @@ def provenance(extra: dict | None = None) -> dict:
     return record
 
 
-def run_record(cfg: Config, **extra: Any) -> dict:
-    """Standard header of every result JSON: resolved config, its hash, provenance."""
+def run_record(cfg: Config, *, agent: bool = False, **extra: Any) -> dict:
+    """Standard header of every result JSON: resolved config, its hash (`agent`: an agent-side result,
+    `config.config_hash`), provenance."""
     from dreamer4.train.precision import precision_record
 
     device = None if cfg.train.device == "auto" else cfg.train.device
     prov = provenance({"precision": precision_record(cfg.train.precision, device), **(extra or {})})
-    return {"config": to_dict(cfg), "config_hash": config_hash(cfg), "provenance": prov}
+    return {"config": to_dict(cfg), "config_hash": config_hash(cfg, agent=agent), "provenance": prov}

@@ -105,6 +105,30 @@ def test_hash_is_stable_and_sensitive():
     assert config_hash(c) != config_hash(a)
 
 
+def test_world_model_hashes_are_blind_to_agent_fields_that_changed_default():
+    # reward_items became "all" (paper §4.1 "Data mixture"); tokenizer, dynamics and cascade results
+    # stored with "relevant" stay current, while agent runs and diamond rows still tell the two apart.
+    cfg = load_config("smoke")
+    relevant = merge(cfg, {"agent": {"reward_items": "relevant"}})
+    assert cfg.agent.reward_items == "all"
+    assert config_hash(cfg) == config_hash(relevant)
+    assert config_hash(cfg, agent=True) != config_hash(relevant, agent=True)
+    assert config_hash(cfg) != config_hash(merge(cfg, {"agent": {"gamma": 0.9}}))  # only the pinned field
+
+
+def test_an_agent_run_folder_refuses_another_reward_mixture(tmp_path):
+    from dreamer4.train.logging import RunConfigError, RunDir
+
+    cfg = load_config("smoke")
+    run = RunDir(tmp_path, agent=True)
+    run.open(cfg)
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "last.pt").write_bytes(b"")
+    run.open(cfg)  # the same config resumes
+    with pytest.raises(RunConfigError, match="different config"):
+        run.open(merge(cfg, {"agent": {"reward_items": "relevant"}}))
+
+
 def test_hash_stable_across_processes():
     code = "from dreamer4.config import load_config, config_hash; print(config_hash(load_config('smoke')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

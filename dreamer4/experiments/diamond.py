@@ -586,7 +586,7 @@ def run(profile: str = "small", spec_path: str | Path = SPEC, overrides: Sequenc
             else:
                 actor = RandomActor() if r.kind == "random" else ContractorActor(cfg)
             res = play({r.id: actor}, base, eval_seeds, progress=progress, worlds=worlds)[r.id]
-            record = run_record(cfg, experiment="diamond")
+            record = run_record(cfg, agent=True, experiment="diamond")
             record.update({
                 "row": r.id, "name": r.name, "kind": r.kind, "paper_column": r.paper, "spec": str(spec.path),
                 "spec_version": spec.version, "seed": s, "checkpoint": str(ckpt) if ckpt else None,

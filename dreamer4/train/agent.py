@@ -406,7 +406,7 @@ def fit_agent(cfg: Config, run_dir: str | Path, batches, holdout: dict, dynamics
     joins the run's results.json (the world model's identity, termination statistics)."""
     device = device or _setup(cfg)
     model = AgentModel.from_config(cfg)
-    run = RunDir(run_dir)
+    run = RunDir(run_dir, agent=True)
     if cfg.agent.world_model:
         if dynamics_ckpt is None:
             raise ConfigError("agent.world_model=true needs a pretrained dynamics checkpoint (dynamics_ckpt)")
@@ -427,7 +427,7 @@ def fit_agent(cfg: Config, run_dir: str | Path, batches, holdout: dict, dynamics
 
     summary = train_loop(cfg, run, model, step_fn, batches, lambda: evaluate_agent(model, holdout, cfg, device),
                          extra_modules={"loss_norm": norm}, device=device, desc="agent")
-    record = run_record(cfg)
+    record = run_record(cfg, agent=True)
     record.update({"kind": "agent", "world_model": cfg.agent.world_model, "task_input": cfg.agent.task_input,
                    "params": num_params(model), "head_params": num_params(model.heads),
                    "init_from": str(dynamics_ckpt) if cfg.agent.world_model else None,
@@ -554,11 +554,11 @@ def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent
         return {"loss": weighted_sum(loss.terms, scales), **{k: v.detach() for k, v in loss.terms.items()},
                 **loss.metrics, "tokens": B * ic.horizon * model.dynamics.tokens_per_frame}
 
-    run = RunDir(run_dir)
+    run = RunDir(run_dir, agent=True)
     summary = train_loop(cfg, run, model, step_fn, contexts,
                          lambda: evaluate_imagine(model, prior, holdout, cfg, device),
                          extra_modules={"prior": prior}, device=device, desc="imagine")
-    record = run_record(cfg)
+    record = run_record(cfg, agent=True)
     record.update({"kind": "imagine", "init_from": str(agent_ckpt), "params": num_params(model),
                    "trained_params": sum(p.numel() for p in model.parameters() if p.requires_grad),
                    **(extra_record or {}), **_summary(run, summary)})

@@ -100,10 +100,12 @@ def read_metrics(path: str | Path, kind: str | None = None) -> list[dict]:
 
 
 class RunDir:
-    """One run's folder. `open` writes/checks `config.yaml`; `finish` writes `results.json`."""
+    """One run's folder. `open` writes/checks `config.yaml`; `finish` writes `results.json`.
+    `agent`: an agent run, whose config hash covers every agent field (`config.config_hash`)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, agent: bool = False):
         self.path = Path(path)
+        self.agent = agent
         self.ckpt_dir = self.path / "checkpoints"
         self.last_ckpt = self.ckpt_dir / "last.pt"
         self.metrics_path = self.path / "metrics.jsonl"
@@ -115,7 +117,7 @@ class RunDir:
 
         if is_main():
             self.path.mkdir(parents=True, exist_ok=True)
-        text = f"# config_hash: {config_hash(cfg)}\n" + dump_yaml(cfg)
+        text = f"# config_hash: {config_hash(cfg, agent=self.agent)}\n" + dump_yaml(cfg)
         if self.config_path.exists() and self.last_ckpt.exists():
             old = self.config_path.read_text().splitlines()[0]
             if old != text.splitlines()[0]:
