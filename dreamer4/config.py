@@ -333,6 +333,12 @@ class AgentConfig:
     reward_scale: float = 1.0
     dynamics_scale: float = 1.0  # video-prediction loss on the uniform half (world_model only)
     continuation_scale: float = 1.0
+    # How the continuation loss counts frames. "window": each frame of each sampled window once; windows
+    # start uniformly, so a frame counts in proportion to the windows that cover it and an episode's last
+    # frame (its only terminal one) counts 1/T of an interior frame. "step": each frame weighted by
+    # T / (windows covering it), so every recorded step counts once in expectation (exact for uniform
+    # windows, which the extra source's all are) and the head's base rate is the per-step death rate.
+    continuation_weight: Literal["window", "step"] = "window"
     gamma: float = 0.997  # discount γ (eq:val)
     lam: float = 0.95  # λ of the λ-returns; the paper does not state it: DreamerV3's 0.95
     pmpo_alpha: float = 0.5  # α: weight of the positive-advantage set (eq:pol)
@@ -727,7 +733,7 @@ ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spat
                SamplingConfig: {"mean": False},
                AgentConfig: {"continuation": False, "extra_source": "none", "extra_episodes": 64, "extra_items": 2,
                              "extra_length": 1000,
-                             "continuation_scale": 1.0},
+                             "continuation_scale": 1.0, "continuation_weight": "window"},
                DiamondConfig: {"world_model": "runs", "calibration_windows": 64}}
 # Agent-side fields that no world-model result reads (tokenizer and dynamics runs, cascade, actgen and
 # golden rows, evaluations), hashed there at a fixed value — the one every such result was stored with

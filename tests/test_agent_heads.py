@@ -318,6 +318,27 @@ def test_trained_continuation_head_predicts_the_terminal_frame_itself():
     assert all(float(p_end[t]) < 0.1 for t in range(T) if t != 5), p_end
 
 
+@pytest.mark.parametrize("weighting", ["window", "step"])
+def test_continuation_term_weights_frames_by_their_window_coverage_under_step(weighting):
+    from dreamer4.agent import losses as L
+
+    cfg = smoke_cfg("agent.continuation=true", f"agent.continuation_weight={weighting}")
+    torch.manual_seed(0)
+    model = AgentModel.from_config(cfg)
+    T, F = 4, model.heads.policy.trunk[0].weight.shape[0]
+    h = torch.randn(2, T, F)
+    terminal = torch.zeros(2, T, dtype=torch.bool)
+    terminal[1, 3] = True
+    coverage = torch.tensor([[2, 3, 4, 4], [4, 3, 2, 1]])  # item 1's window ends at its episode's death
+    batch = {"relevant": torch.tensor([True, False]), "action": torch.zeros(2, T, dtype=torch.long),
+             "action_mask": torch.ones(2, T, dtype=torch.bool), "task_reward": torch.zeros(2, T),
+             "single_image": torch.tensor([False, False]), "terminal": terminal, "coverage": coverage}
+    terms, _ = agent_terms(model, h, batch, cfg)
+    weight = T / coverage.float() if weighting == "step" else None
+    want = L.continuation_nll(model.heads.continuation(h), terminal, torch.ones(2, T, dtype=torch.bool), weight)
+    torch.testing.assert_close(terms["continuation"], want)
+
+
 def test_continuation_head_is_off_by_default_and_starts_near_always_continue():
     assert AgentModel.from_config(smoke_cfg()).heads.continuation is None
     model = AgentModel.from_config(smoke_cfg("agent.continuation=true"))

@@ -174,3 +174,24 @@ def test_continuation_nll_is_bce_on_continues():
     want = (-torch.log(torch.sigmoid(torch.tensor(2.0))) - torch.log(1 - torch.sigmoid(torch.tensor(-1.0)))) / 2
     torch.testing.assert_close(L.continuation_nll(logits, terminal, mask), want)
     assert float(L.continuation_nll(logits, terminal, torch.zeros_like(mask))) == 0.0
+    torch.testing.assert_close(L.continuation_nll(logits, terminal, mask, torch.tensor([[3.0, 1.0, 7.0]])),
+                               (3 * -torch.log(torch.sigmoid(torch.tensor(2.0)))
+                                - torch.log(1 - torch.sigmoid(torch.tensor(-1.0)))) / 4)
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_step_weighting_makes_the_continuation_optimum_the_per_step_death_rate(weighted):
+    # Every window of T frames of one n-frame episode that ends in death (its last frame terminal), as the
+    # uniform sampler draws them. The constant logit that minimises the loss is the (weighted) mean target:
+    # 1 / n with the `step` weights T / coverage, 1 / (T (n − T + 1)) without.
+    from dreamer4.data.loader import window_coverage
+
+    n, T = 12, 4
+    starts = torch.arange(n - T + 1)
+    frame = starts[:, None] + torch.arange(T)
+    terminal, mask = frame == n - 1, torch.ones(frame.shape, dtype=torch.bool)
+    weight = T / torch.from_numpy(window_coverage(frame.numpy(), torch.full(frame.shape, n).numpy(), T)).float() \
+        if weighted else None
+    p_star = 1 / n if weighted else 1 / (T * (n - T + 1))
+    loss = lambda p: float(L.continuation_nll(torch.full(frame.shape, math.log((1 - p) / p)), terminal, mask, weight))
+    assert loss(p_star) < min(loss(p_star * 1.05), loss(p_star / 1.05))

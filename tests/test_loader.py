@@ -10,7 +10,7 @@ import torch
 
 from dreamer4.config import ConfigError, LoaderConfig
 from dreamer4.data.episodes import DatasetError, Episode, write_dataset
-from dreamer4.data.loader import SequenceLoader, labeled_prefix, stochastic_round
+from dreamer4.data.loader import SequenceLoader, labeled_prefix, stochastic_round, window_coverage
 
 NAMES = ("collect_wood", "place_table", "collect_stone", "eat_cow")
 N_EPISODES = 24
@@ -88,6 +88,7 @@ def test_keys_shapes_dtypes(ds):
         "task": ((B,), torch.int64),
         "task_reward": ((B, T), torch.float32), "relevant": ((B,), torch.bool),
         "single_image": ((B,), torch.bool), "episode": ((B,), torch.int64), "start": ((B,), torch.int64),
+        "coverage": ((B, T), torch.int64),
     }
     assert set(b) == set(expect) and loader.action_space.name == "crafter"  # one integer action
     for k, (shape, dtype) in expect.items():
@@ -114,6 +115,19 @@ def test_windows_hold_the_right_frames(ds):
             np.testing.assert_array_equal(b["done"][j].numpy(), ep.done[start:start + T])
             labeled = b["action_mask"][j].numpy()
             np.testing.assert_array_equal(b["action"][j].numpy()[labeled], ep.action[start:start + T][labeled])
+
+
+def test_coverage_counts_the_windows_that_hold_each_frame(ds):
+    loader = SequenceLoader(ds, cfg(relevant_frac=0.5, long_every=3))
+    for i in range(20):
+        b = loader.batch(i)
+        T = b["coverage"].shape[1]
+        for j in range(8):
+            n, start = loader.episodes[int(b["episode"][j])].frames, int(b["start"][j])
+            brute = [sum(s <= f < s + T for s in range(n - T + 1)) for f in range(start, start + T)]
+            assert b["coverage"][j].tolist() == brute
+    assert window_coverage(np.arange(5), np.full(5, 5), 5).tolist() == [1] * 5  # one window: every frame once
+    assert window_coverage(np.array([0, 3, 9]), np.full(3, 10), 4).tolist() == [1, 4, 1]
 
 
 def test_reset_frame_action_is_masked(ds):

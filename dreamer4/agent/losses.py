@@ -189,13 +189,17 @@ def lambda_returns(reward: Tensor, value: Tensor, cont: Tensor, gamma: float, la
     return torch.stack(out[::-1], dim=1)
 
 
-def continuation_nll(logits: Tensor, terminal: Tensor, mask: Tensor) -> Tensor:
+def continuation_nll(logits: Tensor, terminal: Tensor, mask: Tensor, weight: Tensor | None = None) -> Tensor:
     """−ln p(continues_t) with target 1 − terminal_t: binary cross-entropy of the continuation logits
-    (..., ) at the frames where `mask` holds, mean over them (0 when there are none)."""
+    (..., ) at the frames where `mask` holds, mean over them (0 when there are none); with `weight`
+    (same shape, > 0) the weighted mean (`agent.continuation_weight: step`)."""
     assert logits.shape == terminal.shape == mask.shape, \
         f"logits {tuple(logits.shape)}, terminal {tuple(terminal.shape)}, mask {tuple(mask.shape)} must match"
     nll = F.binary_cross_entropy_with_logits(logits.float(), 1.0 - terminal.float(), reduction="none")
-    return masked_mean(nll, mask.bool())
+    if weight is None:
+        return masked_mean(nll, mask.bool())
+    w = weight.float() * mask.float()
+    return (nll * w).sum() / w.sum().clamp_min(1e-12)
 
 
 def predicted_ends(cont_prob: Tensor, threshold: float = 0.5) -> tuple[Tensor, Tensor]:

@@ -95,6 +95,12 @@ def labeled_prefix(frames: np.ndarray, frac: float) -> int:
     return int(np.argmin(np.abs(cum - frac * cum[-1])))  # ties → fewer episodes
 
 
+def window_coverage(i: np.ndarray, n: np.ndarray, T: int) -> np.ndarray:
+    """How many windows of T frames inside an episode of n ≥ T frames hold its frame i: the uniform
+    window sampler's relative rate for that frame (1 for the first and last frame, T in the interior)."""
+    return (np.minimum(i, n - T) - np.maximum(0, i - T + 1) + 1).astype(np.int64)
+
+
 class _Windows:
     """Valid window starts for one length T (global frame indices into the loader's arrays)."""
 
@@ -306,8 +312,15 @@ class SequenceLoader:
             "single_image": s["single_image"],
             "episode": episode.astype(np.int64),
             "start": s["start"] - self.ep_start[episode],
+            "coverage": self.coverage(s["start"], T),
         }
         return {k: to_torch(v, self.device) for k, v in out.items()}
+
+    def coverage(self, start: np.ndarray, T: int) -> np.ndarray:
+        """(B, T) `window_coverage` of the frames of the windows that begin at the global frames `start`."""
+        episode = self.frame_episode[start]
+        i = (start - self.ep_start[episode])[:, None] + np.arange(T)  # frame index within its episode
+        return window_coverage(i, self.ep_frames[episode][:, None], T)
 
     def iterate(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
         """Batches `start, start+1, …` (resume a run at its step: `iterate(step)`)."""

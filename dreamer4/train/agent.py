@@ -290,7 +290,10 @@ def agent_terms(model: AgentModel, h: torch.Tensor, batch: dict, cfg: Config) ->
         terminal = batch["terminal"].to(h.device).bool()
         c_mask = items["continuation"][:, None].expand(B, T)
         c_logits = heads.continuation(h)  # (B, T): distance 0, frame t terminal ⇔ died on entering it
-        terms["continuation"] = L.continuation_nll(c_logits, terminal, c_mask)
+        weight = None
+        if cfg.agent.continuation_weight == "step":  # every recorded step once (config comment)
+            weight = T / batch["coverage"].to(h.device).float()
+        terms["continuation"] = L.continuation_nll(c_logits, terminal, c_mask, weight)
         with torch.no_grad():
             metrics["terminal_frames"] = (terminal & c_mask).float().sum()
             metrics["term_rate_pred"] = L.masked_mean(1 - torch.sigmoid(c_logits.float()), c_mask)
