@@ -17,7 +17,7 @@ import os
 import pytest
 import torch
 
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.dynamics import DynamicsModel
 from dreamer4.metrics.speed import (
     cached_frame_seconds,

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.data.episodes import Episode, write_dataset
 from dreamer4.data.loader import SequenceLoader
 

@@ -21,7 +21,7 @@ import time
 import pytest
 import torch
 
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.dynamics import DynamicsModel
 from dreamer4.metrics.speed import interactive_fps
 from dreamer4.nn.stream import compile_seconds

@@ -2,7 +2,7 @@
 
 Every command takes `--profile P`, optional `--config FILE` (repeatable; a path relative to the
 repository also works from elsewhere, e.g. `dreamer4/profiles/vpt_gpu.yaml`) and `key.sub=value`
-overrides, resolved by `dreamer4.config.load_config`. Overrides may come anywhere after the command
+overrides, resolved by `dreamer4.config_load.load_config`. Overrides may come anywhere after the command
 (also after its options: `import-vpt SRC --out DIR vpt.height=144`). Commands import their
 implementation lazily so `dreamer4 --help` stays fast.
 
@@ -18,15 +18,16 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dreamer4.config import PROFILES, ConfigError, dump_yaml, load_config
-from dreamer4.errors import one_line
+from dreamer4.config import PROFILES
+from dreamer4.config_load import dump_yaml, load_config
+from dreamer4.errors import ConfigError, one_line
 
 
 # (module, class, label) of the project errors, most specific first. Looked up in `sys.modules` rather
 # than imported: an exception of a class exists only once its module was imported, and importing
 # `train.checkpoint` / `metrics.i3d` (torch) just to print a config error would cost seconds.
 PROJECT_ERRORS = (
-    ("dreamer4.config", "ConfigError", "config error"),  # SpecError subclasses it
+    ("dreamer4.errors", "ConfigError", "config error"),  # SpecError subclasses it
     ("dreamer4.data.episodes", "DatasetError", "dataset error"),  # EpisodeError: one episode file
     ("dreamer4.train.checkpoint", "CheckpointError", "checkpoint error"),
     ("dreamer4.metrics.i3d", "I3DWeightsError", "I3D weights"),

@@ -1,38 +1,25 @@
-"""Typed configuration: one dataclass tree, YAML + dotted overrides, named profiles.
+"""Typed configuration: one dataclass tree, its named profiles and its cross-field checks.
 
-Resolution order (later wins): dataclass defaults → profile overlay
-(`dreamer4/profiles/<name>.yaml`) → YAML files given by the user → `key.sub=value` overrides.
-Every step is strict: an unknown key is an error naming the key and its closest valid
-siblings; values are checked against the field's type (ints may widen to floats, nothing
-else is coerced). Choices are `Literal` fields, never sentinel values.
+Choices are `Literal` fields, never sentinel values. Resolving a config from a profile, YAML files
+and dotted overrides (`load_config`) lives in `dreamer4/config_load.py`.
 
-`config_hash` hashes the fully resolved tree (canonical JSON), so two runs with the same
-hash trained the same thing. `provenance` records where a result came from: git commit and
-dirty flag, library versions, CPU/GPU, threads.
+A config's identity (`config_hash`, `canonical`) and a result's provenance live in
+`dreamer4/records.py`.
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import difflib
-import hashlib
-import json
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
+from dreamer4.errors import ConfigError
 
 PROFILES = ("smoke", "small", "gpu", "paper")
 PROFILE_DIR = Path(__file__).parent / "profiles"
 REPO_ROOT = Path(__file__).resolve().parent.parent
-
-
-class ConfigError(ValueError):
-    """A config key or value is wrong; the message names it and what was expected."""
 
 
 # --------------------------------------------------------------------------- sections
@@ -486,141 +473,7 @@ class Config:
         return Path(template.format(profile=self.profile, domain=self.env.domain))
 
 
-# --------------------------------------------------------------------------- merging
-
-
-def _closest(key: str, valid: typing.Iterable[str]) -> str:
-    valid = sorted(valid)
-    near = difflib.get_close_matches(key, valid, n=3, cutoff=0.5)
-    hint = f"did you mean {', '.join(repr(n) for n in near)}? " if near else ""
-    return f"{hint}valid keys: {', '.join(valid)}"
-
-
-def _check_value(value: Any, tp: Any, where: str) -> Any:
-    """Return `value` validated against type `tp` (lightly coerced: int→float, list→tuple)."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if tp is Any:
-        return value
-    if origin is Literal:
-        if value not in args:
-            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
-        return value
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _check_value(value, arg, where)
-            except ConfigError as e:
-                errors.append(str(e))
-        raise ConfigError(errors[0] if len(errors) == 1 else f"{where}: {value!r} matches none of {args}")
-    if origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}")
-            return tuple(_check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
-        inner = args[0] if args else Any
-        items = [_check_value(v, inner, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(items) if origin is tuple else items
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping for section {tp.__name__}, got {value!r}")
-        return merge(tp(), value, where)
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    raise ConfigError(f"{where}: unsupported config type {tp!r}")
-
-
-def merge(cfg: Any, data: dict, where: str = "") -> Any:
-    """Return a copy of dataclass `cfg` with the nested mapping `data` applied (strict)."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where or 'config'}: expected a mapping, got {data!r}")
-    hints = typing.get_type_hints(type(cfg))
-    names = {f.name for f in dataclasses.fields(cfg)}
-    updates = {}
-    for key, value in data.items():
-        path = f"{where}.{key}" if where else str(key)
-        if key not in names:
-            raise ConfigError(f"unknown config key {path!r}; {_closest(str(key), names)}")
-        tp = hints[key]
-        current = getattr(cfg, key)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            updates[key] = merge(current, value, path)
-        else:
-            updates[key] = _check_value(value, tp, path)
-    return dataclasses.replace(cfg, **updates)
-
-
-def parse_overrides(overrides: typing.Iterable[str]) -> dict:
-    """`["a.b=3", "c=[1,2]"]` → nested dict; values are parsed as YAML scalars/lists."""
-    out: dict = {}
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r} must look like key.sub=value")
-        key, raw = item.split("=", 1)
-        value = yaml.safe_load(raw) if raw.strip() else ""
-        node = out
-        parts = key.strip().split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"override {item!r} conflicts with an earlier override of {part!r}")
-        node[parts[-1]] = value
-    return out
-
-
-def load_yaml(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} does not exist")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {e}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"config file {str(path)!r}: expected a mapping at the top level")
-    return data
-
-
-def profile_overlay(profile: str) -> dict:
-    if profile not in PROFILES:
-        raise ConfigError(f"unknown profile {profile!r}; {_closest(profile, PROFILES)}")
-    return load_yaml(PROFILE_DIR / f"{profile}.yaml")
-
-
-def load_config(
-    profile: str = "small",
-    files: typing.Iterable[str | Path] = (),
-    overrides: typing.Iterable[str] = (),
-) -> Config:
-    """Resolve defaults → profile → files → dotted overrides into a validated `Config`."""
-    cfg = merge(Config(), profile_overlay(profile), f"profile {profile}")
-    cfg = dataclasses.replace(cfg, profile=profile)
-    for path in files:
-        cfg = merge(cfg, load_yaml(path), str(path))
-    cfg = merge(cfg, parse_overrides(overrides), "")
-    validate(cfg)
-    return cfg
+# --------------------------------------------------------------------------- cross-field checks
 
 
 def validate(cfg: Config) -> None:
@@ -712,75 +565,3 @@ def _validate_transformer(t: TransformerConfig, where: str) -> None:
     if head_dim % 2 or head_dim < 8:
         raise ConfigError(f"{where}: head size width/heads = {t.width}/{t.heads} = {head_dim} must be even and "
                           f"≥ 8 (RoPE rotates pairs over time, row and column)")
-
-
-# --------------------------------------------------------------------------- records
-
-
-def to_dict(cfg: Any) -> dict:
-    return dataclasses.asdict(cfg)
-
-
-# Fields that choose how or where a run executes, not what it computes, left out of the hash so
-# that results stay current across them: the DDP test proves N ranks × B/N equal 1 rank × B, and
-# where data and runs live is not what they are (a dataset's identity is its manifest checksum,
-# which the stages that read it key their outputs by).
-EXECUTION_ONLY = {TrainConfig: ("parallel",), Config: ("data_dir", "runs_dir"),
-                  SamplingConfig: ("fast", "compile")}  # how frames are computed, not which (equal up to rounding)
-# Fields added after results were stored, hashed only when set away from their default (which
-# reproduces the earlier behaviour exactly), so adding them left those results current.
-ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed", "context_skip": False},
-               SamplingConfig: {"mean": False},
-               AgentConfig: {"continuation": False, "extra_source": "none", "extra_episodes": 64, "extra_items": 2,
-                             "extra_length": 1000,
-                             "continuation_scale": 1.0, "continuation_weight": "window"},
-               DiamondConfig: {"world_model": "runs", "calibration_windows": 64}}
-# Agent-side fields that no world-model result reads (tokenizer and dynamics runs, cascade, actgen and
-# golden rows, evaluations), hashed there at a fixed value — the one every such result was stored with
-# — so that changing their default leaves those results current. Agent-side hashes
-# (`config_hash(cfg, agent=True)`: Phase 2 / Phase 3 runs and diamond rows) hash the real value.
-# reward_items: default "relevant" until 2026-12-18, now "all" (issue 20).
-WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant"}}
-
-
-def _sections(d: dict, cls: type, target: type) -> list[dict]:
-    """The sub-dicts of config dict `d` (of a `cls`) that hold a `target` section."""
-    if cls is target:
-        return [d]
-    default = cls()
-    return [d[f.name] for f in dataclasses.fields(cls)
-            if isinstance(getattr(default, f.name), target) and isinstance(d.get(f.name), dict)]
-
-
-def canonical(d: dict, cls: type | None = None) -> dict:
-    """A config dict (of a `cls`, default `Config`) as it is hashed and compared: `EXECUTION_ONLY`
-    fields dropped, `ADDED_LATER` fields dropped where at their default. Works on the `config` a
-    result file stored before a field existed, so old and new results compare equal."""
-    cls = cls or Config
-    d = copy.deepcopy(d)
-    for target, keys in EXECUTION_ONLY.items():
-        for sub in _sections(d, cls, target):
-            for k in keys:
-                sub.pop(k, None)
-    for target, defaults in ADDED_LATER.items():
-        for sub in _sections(d, cls, target):
-            for k, value in defaults.items():
-                if k in sub and sub[k] == value:
-                    sub.pop(k)
-    return d
-
-
-def config_hash(cfg: Any, *, agent: bool = False) -> str:
-    """Short stable hash of the resolved config (canonical JSON), without `EXECUTION_ONLY` fields.
-    `agent=False` (every world-model result): `WORLD_MODEL_BLIND` fields at their fixed value."""
-    d = canonical(to_dict(cfg), type(cfg))
-    if not agent:
-        for target, pinned in WORLD_MODEL_BLIND.items():
-            for sub in _sections(d, type(cfg), target):
-                sub.update({k: v for k, v in pinned.items() if k in sub})
-    blob = json.dumps(d, sort_keys=True, separators=(",", ":"), default=list)
-    return hashlib.sha256(blob.encode()).hexdigest()[:12]
-
-
-def dump_yaml(cfg: Any) -> str:
-    return yaml.safe_dump(json.loads(json.dumps(to_dict(cfg), default=list)), sort_keys=False)

@@ -55,7 +55,8 @@ import torch
 from torch import Tensor, nn
 
 from dreamer4.actions import ActionEncoder, ActionValue, get_action_space
-from dreamer4.config import Config, ConfigError, DynamicsConfig, TransformerConfig
+from dreamer4.config import Config, DynamicsConfig, TransformerConfig
+from dreamer4.errors import ConfigError
 from dreamer4.nn import KVCache, TokenLayout, Transformer
 from dreamer4.nn.stream import StreamingPass, param_version
 

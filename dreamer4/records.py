@@ -3,7 +3,11 @@ config, its hash, the code version a run started from, library versions and the 
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import functools
+import hashlib
+import json
 import os
 import platform
 import subprocess
@@ -11,7 +15,87 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dreamer4.config import REPO_ROOT, Config, config_hash, to_dict
+from dreamer4.config import (
+    REPO_ROOT,
+    AgentConfig,
+    Config,
+    DiamondConfig,
+    DynamicsConfig,
+    ObjectiveConfig,
+    SamplingConfig,
+    TrainConfig,
+)
+
+
+# --------------------------------------------------------------------------- identity
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+# Fields that choose how or where a run executes, not what it computes, left out of the hash so
+# that results stay current across them: the DDP test proves N ranks × B/N equal 1 rank × B, and
+# where data and runs live is not what they are (a dataset's identity is its manifest checksum,
+# which the stages that read it key their outputs by).
+EXECUTION_ONLY = {TrainConfig: ("parallel",), Config: ("data_dir", "runs_dir"),
+                  SamplingConfig: ("fast", "compile")}  # how frames are computed, not which (equal up to rounding)
+# Fields added after results were stored, hashed only when set away from their default (which
+# reproduces the earlier behaviour exactly), so adding them left those results current.
+ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed", "context_skip": False},
+               SamplingConfig: {"mean": False},
+               AgentConfig: {"continuation": False, "extra_source": "none", "extra_episodes": 64, "extra_items": 2,
+                             "extra_length": 1000,
+                             "continuation_scale": 1.0, "continuation_weight": "window"},
+               DiamondConfig: {"world_model": "runs", "calibration_windows": 64}}
+# Agent-side fields that no world-model result reads (tokenizer and dynamics runs, cascade, actgen and
+# golden rows, evaluations), hashed there at a fixed value — the one every such result was stored with
+# — so that changing their default leaves those results current. Agent-side hashes
+# (`config_hash(cfg, agent=True)`: Phase 2 / Phase 3 runs and diamond rows) hash the real value.
+# reward_items: default "relevant" until 2026-12-18, now "all" (issue 20).
+WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant"}}
+
+
+def _sections(d: dict, cls: type, target: type) -> list[dict]:
+    """The sub-dicts of config dict `d` (of a `cls`) that hold a `target` section."""
+    if cls is target:
+        return [d]
+    default = cls()
+    return [d[f.name] for f in dataclasses.fields(cls)
+            if isinstance(getattr(default, f.name), target) and isinstance(d.get(f.name), dict)]
+
+
+def canonical(d: dict, cls: type | None = None) -> dict:
+    """A config dict (of a `cls`, default `Config`) as it is hashed and compared: `EXECUTION_ONLY`
+    fields dropped, `ADDED_LATER` fields dropped where at their default. Works on the `config` a
+    result file stored before a field existed, so old and new results compare equal."""
+    cls = cls or Config
+    d = copy.deepcopy(d)
+    for target, keys in EXECUTION_ONLY.items():
+        for sub in _sections(d, cls, target):
+            for k in keys:
+                sub.pop(k, None)
+    for target, defaults in ADDED_LATER.items():
+        for sub in _sections(d, cls, target):
+            for k, value in defaults.items():
+                if k in sub and sub[k] == value:
+                    sub.pop(k)
+    return d
+
+
+def config_hash(cfg: Any, *, agent: bool = False) -> str:
+    """Short stable hash of the resolved config (canonical JSON), without `EXECUTION_ONLY` fields.
+    `agent=False` (every world-model result): `WORLD_MODEL_BLIND` fields at their fixed value."""
+    d = canonical(to_dict(cfg), type(cfg))
+    if not agent:
+        for target, pinned in WORLD_MODEL_BLIND.items():
+            for sub in _sections(d, type(cfg), target):
+                sub.update({k: v for k, v in pinned.items() if k in sub})
+    blob = json.dumps(d, sort_keys=True, separators=(",", ":"), default=list)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+# --------------------------------------------------------------------------- provenance
 
 
 def _git(*args: str) -> str | None:

@@ -31,7 +31,10 @@ import torch
 import yaml
 
 from dreamer4.data.episodes import sha256_file  # re-exported: golden, quality and play hash bundles with it
-from dreamer4.config import REPO_ROOT, Config, ConfigError, canonical, config_hash, merge, to_dict
+from dreamer4.config import REPO_ROOT, Config
+from dreamer4.config_load import merge
+from dreamer4.errors import ConfigError
+from dreamer4.records import canonical, config_hash, to_dict
 from dreamer4.io import atomic_write_bytes, atomic_write_json
 from dreamer4.train.checkpoint import CheckpointError, load_checkpoint, load_weights
 

@@ -136,7 +136,7 @@ def diamond_records(profile: str, results: str | Path, need: Iterable[str] = ())
 def diamond_config(profile: str, record: dict):
     """The profile config with the `env` and `diamond` sections a diamond record was evaluated with
     (what `diamond.build_table`'s notes describe)."""
-    from dreamer4.config import load_config, merge
+    from dreamer4.config_load import load_config, merge
 
     return merge(load_config(profile), {k: record["config"][k] for k in ("env", "diamond")})
 

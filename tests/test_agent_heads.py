@@ -8,7 +8,7 @@ from dreamer4.actions import get_action_space
 from dreamer4.agent.heads import AgentModel, PolicyHead, TaskEmbedding
 from dreamer4.agent.imagination import imagination_loss, rollout
 from dreamer4.agent.policy import PixelPolicy, observation_signal
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.dynamics import DynamicsModel
 from dreamer4.envs.tasks import AGENT_TASKS
 from dreamer4.tokenizer import Tokenizer

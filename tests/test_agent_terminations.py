@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.data.terminations import clopper_pearson, termination_stats
 
 

@@ -20,7 +20,9 @@ import torch
 
 from dreamer4 import cli
 from dreamer4.cli import main
-from dreamer4.config import REPO_ROOT, ConfigError, dump_yaml, load_config
+from dreamer4.config import REPO_ROOT
+from dreamer4.config_load import dump_yaml, load_config
+from dreamer4.errors import ConfigError
 from dreamer4.data.episodes import MANIFEST_NAME, Episode, write_dataset, write_manifest
 from dreamer4.train.checkpoint import CheckpointMismatchError, load_model_weights, save_checkpoint
 

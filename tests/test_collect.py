@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.data.collect import RandomPolicy, collect, identity, is_holdout, random_policy
 from dreamer4.data.episodes import MANIFEST_NAME, Dataset, DatasetError, read_episode
 

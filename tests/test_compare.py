@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from dreamer4.cli import main
-from dreamer4.config import dump_yaml, load_config
+from dreamer4.config_load import dump_yaml, load_config
 from dreamer4.experiments import compare as CMP
 from dreamer4.experiments import quality as Q
 from dreamer4.report.compare import render

@@ -6,16 +6,10 @@ import sys
 
 import pytest
 
-from dreamer4.config import (
-    PROFILES,
-    Config,
-    ConfigError,
-    config_hash,
-    load_config,
-    merge,
-    parse_overrides,
-)
-from dreamer4.records import provenance, run_record
+from dreamer4.config import PROFILES, Config
+from dreamer4.config_load import load_config, merge, parse_overrides
+from dreamer4.errors import ConfigError
+from dreamer4.records import config_hash, provenance, run_record
 
 
 @pytest.mark.parametrize("profile", PROFILES)
@@ -130,7 +124,8 @@ def test_an_agent_run_folder_refuses_another_reward_mixture(tmp_path):
 
 
 def test_hash_stable_across_processes():
-    code = "from dreamer4.config import load_config, config_hash; print(config_hash(load_config('smoke')))"
+    code = ("from dreamer4.config_load import load_config; from dreamer4.records import config_hash; "
+            "print(config_hash(load_config('smoke')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == config_hash(load_config("smoke"))
 
@@ -177,7 +172,8 @@ def test_provenance_names_the_code_a_run_started_from(monkeypatch):
 def test_results_stored_before_a_field_existed_still_compare_equal():
     """`canonical` drops fields added later (at their default) and execution-only ones, so a stored
     config without `dynamics.spatial_layout` matches today's config; one set away from it does not."""
-    from dreamer4.config import canonical, load_config, to_dict
+    from dreamer4.config_load import load_config
+    from dreamer4.records import canonical, to_dict
 
     now = to_dict(load_config("small"))
     stored = to_dict(load_config("small"))

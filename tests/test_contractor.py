@@ -6,7 +6,9 @@ import json
 
 import pytest
 
-from dreamer4.config import ConfigError, ContractorConfig, load_config
+from dreamer4.config import ContractorConfig
+from dreamer4.config_load import load_config
+from dreamer4.errors import ConfigError
 from dreamer4.data.contractor import ACTIONS, ACHIEVEMENT, MILESTONES, Contractor
 from dreamer4.envs.crafter import CrafterEnv
 

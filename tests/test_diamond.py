@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from dreamer4.config import ConfigError, load_config
+from dreamer4.config_load import load_config
+from dreamer4.errors import ConfigError
 from dreamer4.envs.tasks import AGENT_TASKS, Rung
 from dreamer4.experiments import diamond as D
 from dreamer4.experiments import diamond_report as R

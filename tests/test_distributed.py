@@ -22,7 +22,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from dreamer4.config import ConfigError, load_config
+from dreamer4.config_load import load_config
+from dreamer4.errors import ConfigError
 
 WORLD = 2
 B = 4  # global batch: 2 rows per rank

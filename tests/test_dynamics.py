@@ -6,7 +6,9 @@ import pytest
 import torch
 
 from dreamer4.actions import ACTION_SPACES, ActionEncoder, get_action_space, step_action
-from dreamer4.config import ConfigError, DynamicsConfig, TransformerConfig, load_config
+from dreamer4.config import DynamicsConfig, TransformerConfig
+from dreamer4.config_load import load_config
+from dreamer4.errors import ConfigError
 from dreamer4.dynamics import DynamicsModel
 
 NB, DB = 8, 8
@@ -381,7 +383,7 @@ def test_grid_layout_needs_latents_on_a_grid():
 
 
 def test_spatial_layout_leaves_older_hashes_alone():
-    from dreamer4.config import config_hash
+    from dreamer4.records import config_hash
 
     base = load_config("small")
     assert config_hash(base) == config_hash(load_config("small", overrides=["dynamics.spatial_layout=packed"]))
@@ -429,7 +431,7 @@ def test_context_skip_is_the_least_squares_estimate_from_both_frames():
 
 
 def test_context_skip_needs_x_prediction_and_leaves_older_hashes_alone():
-    from dreamer4.config import config_hash
+    from dreamer4.records import config_hash
 
     with pytest.raises(ConfigError, match="needs objective.prediction='x', got 'v'"):
         DynamicsModel.from_config(load_config("small", overrides=["dynamics.context_skip=true",

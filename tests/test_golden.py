@@ -7,7 +7,7 @@ import json
 import pytest
 import yaml
 
-from dreamer4.config import ConfigError
+from dreamer4.errors import ConfigError
 from dreamer4.experiments import golden as G
 from dreamer4.world_model import load_world_model
 

@@ -41,7 +41,7 @@ def test_cpu_check_runs_every_stage(monkeypatch, capsys):
 
 def test_gpu_config_keeps_the_profile_structure_and_builds():
     from dreamer4.agent.heads import AgentModel
-    from dreamer4.config import load_config
+    from dreamer4.config_load import load_config
     from dreamer4.dynamics import DynamicsModel
     from dreamer4.tokenizer import Tokenizer
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from dreamer4.config import ConfigError, LoaderConfig
+from dreamer4.config import LoaderConfig
+from dreamer4.errors import ConfigError
 from dreamer4.data.episodes import DatasetError, Episode, write_dataset
 from dreamer4.data.loader import SequenceLoader, labeled_prefix, stochastic_round, window_coverage
 

@@ -6,7 +6,8 @@ import math
 import pytest
 import torch
 
-from dreamer4.config import ConfigError, ObjectiveConfig
+from dreamer4.config import ObjectiveConfig
+from dreamer4.errors import ConfigError
 from dreamer4.objectives import (
     OBJECTIVES,
     check_steps,
@@ -275,7 +276,9 @@ def test_tau_d_distribution_with_a_bootstrap_fraction():
 
 
 def test_bootstrap_fraction_leaves_older_hashes_alone():
-    from dreamer4.config import ConfigError, config_hash, load_config
+    from dreamer4.config_load import load_config
+    from dreamer4.errors import ConfigError
+    from dreamer4.records import config_hash
 
     base = load_config("gpu")  # a profile that keeps the paper's d draw
     assert base.objective.bootstrap_frac is None

@@ -8,7 +8,8 @@ import math
 import pytest
 import torch
 
-from dreamer4.config import ConfigError, load_config
+from dreamer4.config_load import load_config
+from dreamer4.errors import ConfigError
 from dreamer4.train import budget as B
 from dreamer4.train import precision as P
 
@@ -140,7 +141,7 @@ def test_bad_seeds_and_budgets_are_one_line_errors(tmp_path, bad, match):
 
 
 def test_locations_leave_the_config_hash():
-    from dreamer4.config import config_hash
+    from dreamer4.records import config_hash
 
     a = load_config("smoke")
     b = load_config("smoke", overrides=["data_dir=/tmp/elsewhere", "runs_dir=/tmp/runs2"])

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from dreamer4.cli import main
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.experiments import fps as F
 from dreamer4.experiments import regress as R
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.experiments.rollouts import PLATEAU_FACTOR, UNRELATED_FACTOR, bounded_error
 
 

@@ -9,7 +9,8 @@ import warnings
 import pytest
 import torch
 
-from dreamer4.config import ConfigError, ObjectiveConfig, SamplingConfig, TransformerConfig
+from dreamer4.config import ObjectiveConfig, SamplingConfig, TransformerConfig
+from dreamer4.errors import ConfigError
 import dreamer4.nn.stream as stream
 from dreamer4.dynamics import DynamicsModel, DynamicsStream
 from dreamer4.sampling import InteractiveSampler, StreamDecoder, snap_signal
@@ -317,7 +318,8 @@ class Wrapped(torch.nn.Module):
 
 
 def test_fast_path_is_the_default_and_eager_an_option():
-    from dreamer4.config import config_hash, load_config
+    from dreamer4.config_load import load_config
+    from dreamer4.records import config_hash
 
     assert SamplingConfig().fast and SamplingConfig().compile
     model = tiny()
@@ -342,7 +344,7 @@ def test_fast_path_is_the_default_and_eager_an_option():
 
 
 def test_fast_decoder_equals_eager_with_context():
-    from dreamer4.config import load_config
+    from dreamer4.config_load import load_config
     from dreamer4.tokenizer import Tokenizer
 
     cfg = load_config("smoke").tokenizer

@@ -6,7 +6,8 @@ import textwrap
 import pytest
 
 from dreamer4.cli import main
-from dreamer4.config import PROFILES, REPO_ROOT, load_config, merge
+from dreamer4.config import PROFILES, REPO_ROOT
+from dreamer4.config_load import load_config, merge
 from dreamer4.experiments.resolve import flatten, resolve
 from dreamer4.experiments.spec import SpecError, load_spec
 
@@ -273,7 +274,7 @@ def test_extends_errors_name_the_file(tmp_path):
 def test_every_cascade_spec_shares_one_tokenizer():
     """The shared tokenizer's config holds only what the tokenizer reads: the cascade's rows and
     cascade_long's (another dynamics lr, batch and budget) all map to one tokenizer run."""
-    from dreamer4.config import config_hash
+    from dreamer4.records import config_hash
     from dreamer4.experiments.measure import tokenizer_config
 
     hashes = {config_hash(tokenizer_config(r.config))

@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from dreamer4.config import TokenizerConfig, load_config
+from dreamer4.config import TokenizerConfig
+from dreamer4.config_load import load_config
 from dreamer4.metrics.perceptual import ALEXNET_FILE, LPIPS
 from dreamer4.tokenizer import Tokenizer, to_uint8
 from dreamer4.train.loop import RunningRMS, learning_rate, weighted_sum

@@ -10,7 +10,7 @@ import yaml
 
 import dreamer4.train.loop as loop
 from dreamer4.cli import main
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.data.episodes import Episode, write_dataset
 from dreamer4.train.logging import read_metrics
 from dreamer4.train.tokenizer import train_tokenizer

@@ -176,7 +176,7 @@ def test_decode_action_is_inverse_of_encoding():
 
 
 def test_paper_frame_layout_and_profile():
-    from dreamer4.config import load_config
+    from dreamer4.config_load import load_config
 
     lay = PAPER_LAYOUT
     assert lay.padded == (384, 640) and lay.grid == (24, 40) and lay.patch_tokens == 960
@@ -457,7 +457,9 @@ def test_lost_file_is_reimported(imported, tree, tmp_path):
 
 
 def test_config_section_and_validation():
-    from dreamer4.config import Config, ConfigError, VPTConfig as SectionConfig, load_config
+    from dreamer4.config import Config, VPTConfig as SectionConfig
+    from dreamer4.config_load import load_config
+    from dreamer4.errors import ConfigError
 
     assert VPTConfig is SectionConfig and isinstance(Config().vpt, VPTConfig)
     cfg = load_config("smoke", overrides=["vpt.height=144", "vpt.width=256", "vpt.subsets=[8, 9, 10]"])
@@ -504,7 +506,8 @@ def test_cli_import_vpt(tree, imported, tmp_path, monkeypatch, capsys):
 def test_vpt_profile_overlays(profile):
     import torch
 
-    from dreamer4.config import PROFILE_DIR, load_config
+    from dreamer4.config import PROFILE_DIR
+    from dreamer4.config_load import load_config
     from dreamer4.dynamics import DynamicsModel
     from dreamer4.tokenizer import Tokenizer
 
@@ -556,7 +559,7 @@ LOADER_CFG = dict(batch_size=6, seq_len=4, long_seq_len=8, long_every=0, single_
 
 
 def _vpt_model_config():
-    from dreamer4.config import load_config
+    from dreamer4.config_load import load_config
 
     # smoke-sized, reading the imported 36×64 frames (padded to 48×64 for 16-pixel patches)
     return load_config("smoke", overrides=["dynamics.action_space=keyboard_mouse", f"vpt.height={H}",

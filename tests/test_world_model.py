@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dreamer4.config import dump_yaml, load_config
+from dreamer4.config_load import dump_yaml, load_config
 from dreamer4.dynamics import DynamicsModel
 from dreamer4.tokenizer import Tokenizer
 from dreamer4.train.checkpoint import save_checkpoint

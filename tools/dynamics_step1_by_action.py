@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import torch
 from pathlib import Path
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.data.episodes import Dataset
 from dreamer4.experiments.windows import generate_pixels, holdout_windows
 from dreamer4.experiments.measure import load_dynamics

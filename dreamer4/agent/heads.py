@@ -32,7 +32,8 @@ from torch import Tensor, nn
 
 from dreamer4.actions import ActionSpace, ActionValue
 from dreamer4.agent import losses as L
-from dreamer4.config import AgentConfig, Config, ConfigError, DynamicsConfig
+from dreamer4.config import AgentConfig, Config, DynamicsConfig
+from dreamer4.errors import ConfigError
 from dreamer4.dynamics import DynamicsModel, DynamicsOutput
 from dreamer4.envs.tasks import AGENT_TASKS, PAPER_TASKS
 from dreamer4.nn.norms import RMSNorm

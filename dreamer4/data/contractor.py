@@ -50,7 +50,8 @@ from __future__ import annotations
 import numpy as np
 from crafter import constants
 
-from dreamer4.config import ConfigError, ContractorConfig
+from dreamer4.config import ContractorConfig
+from dreamer4.errors import ConfigError
 from dreamer4.data.contractor_world import (
     ACHIEVEMENT, ACTIONS, NOOP, DO, _DIRS, _MOVE, _MOVE_DIR, _NOISE_ACTIONS, _HERE, MILESTONES, _COLLECT, _PLACE_MILESTONE,
     _MAKE_MILESTONE, _COOLDOWN, _NIGHT, _Plan, _Snap,

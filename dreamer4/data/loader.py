@@ -68,7 +68,8 @@ import numpy as np
 import torch
 
 from dreamer4.actions import ActionSpace, get_action_space
-from dreamer4.config import ConfigError, LoaderConfig
+from dreamer4.config import LoaderConfig
+from dreamer4.errors import ConfigError
 from dreamer4.data.episodes import ACTION_EXTRAS, DOMAINS, SPLITS, Dataset, DatasetError, EpisodeInfo
 from dreamer4.envs.tasks import AGENT_TASKS
 

@@ -45,7 +45,8 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from dreamer4.config import Config, config_hash
+from dreamer4.config import Config
+from dreamer4.records import config_hash
 from dreamer4.data.episodes import DOMAINS
 from dreamer4.experiments.actgen_spec import (
     SPEC_PATH,

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from dreamer4.config import REPO_ROOT, Config, _closest
+from dreamer4.config import REPO_ROOT, Config
+from dreamer4.config_load import closest_keys
 from dreamer4.data.episodes import DOMAINS
 from dreamer4.experiments.results import staleness
 from dreamer4.experiments.resolve import resolve
@@ -126,13 +127,13 @@ def _check_claim(c: Any, where: str, panels: dict[str, Panel], claim_ids: set) -
         _fail(where, f"name must be a non-empty string, got {c['name']!r}")
     panel = panels.get(c["panel"])
     if panel is None:
-        _fail(where, f"panel: unknown panel {c['panel']!r}; {_closest(str(c['panel']), panels)}")
+        _fail(where, f"panel: unknown panel {c['panel']!r}; {closest_keys(str(c['panel']), panels)}")
     if c["row"] not in panel.rows:
-        _fail(where, f"row: {c['row']!r} is not a row of panel {panel.id!r}; {_closest(str(c['row']), panel.rows)}")
+        _fail(where, f"row: {c['row']!r} is not a row of panel {panel.id!r}; {closest_keys(str(c['row']), panel.rows)}")
     if c["metric"] not in METRICS:
-        _fail(where, f"metric: unknown metric {c['metric']!r}; {_closest(str(c['metric']), METRICS)}")
+        _fail(where, f"metric: unknown metric {c['metric']!r}; {closest_keys(str(c['metric']), METRICS)}")
     if c["expect"] not in EXPECTS:
-        _fail(where, f"expect: unknown expectation {c['expect']!r}; {_closest(str(c['expect']), EXPECTS)}")
+        _fail(where, f"expect: unknown expectation {c['expect']!r}; {closest_keys(str(c['expect']), EXPECTS)}")
     t = c["threshold"]
     if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
         _fail(where, f"threshold must be a finite number, got {t!r}")
@@ -170,7 +171,7 @@ def load_actgen_spec(path: str | Path = SPEC_PATH) -> ActgenSpec:
             _fail(bwhere, f"expected a mapping of profile names, got {block!r}")
         for name in block:
             if name not in PROFILES:
-                _fail(bwhere, f"unknown profile {name!r}; {_closest(str(name), PROFILES)}")
+                _fail(bwhere, f"unknown profile {name!r}; {closest_keys(str(name), PROFILES)}")
         return block
 
     base = _parse_overrides(data.get("base"), f"{where}: base")
@@ -224,12 +225,12 @@ def load_actgen_spec(path: str | Path = SPEC_PATH) -> ActgenSpec:
             _fail(pwhere, f"eval_domains must be a non-empty list of distinct domains from {DOMAINS}, got {doms!r}")
         for key in ("zero", "full"):
             if p[key] not in seen:
-                _fail(pwhere, f"{key}: unknown row {p[key]!r}; {_closest(str(p[key]), seen)}")
+                _fail(pwhere, f"{key}: unknown row {p[key]!r}; {closest_keys(str(p[key]), seen)}")
         if not isinstance(p["rows"], list) or not p["rows"]:
             _fail(pwhere, "rows must be a non-empty list of row ids")
         for rid in p["rows"]:
             if rid not in seen:
-                _fail(pwhere, f"unknown row {rid!r}; {_closest(str(rid), seen)}")
+                _fail(pwhere, f"unknown row {rid!r}; {closest_keys(str(rid), seen)}")
         panels.append(Panel(id=p["id"], name=str(p["name"]), figure=str(p["figure"]), eval_domains=tuple(doms),
                             zero=p["zero"], full=p["full"], rows=tuple(p["rows"])))
     if not panels:

@@ -36,7 +36,8 @@ from typing import Callable
 
 import numpy as np
 
-from dreamer4.config import REPO_ROOT, ConfigError
+from dreamer4.config import REPO_ROOT
+from dreamer4.errors import ConfigError
 from dreamer4.experiments import quality as Q
 from dreamer4.io import atomic_write_json, atomic_write_text
 
@@ -64,7 +65,9 @@ def find_tokenizer_run(dynamics_run: Path, profile: str) -> Path:
     (`tokenizer`, `shared/tokenizer-*`) or beside the run whose tokenizer config equals the run's."""
     import yaml
 
-    from dreamer4.config import Config, merge, to_dict
+    from dreamer4.config import Config
+    from dreamer4.config_load import merge
+    from dreamer4.records import to_dict
 
     def tok_section(run: Path):
         data = yaml.safe_load((run / "config.yaml").read_text())

@@ -60,8 +60,10 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from dreamer4.config import Config, ConfigError, canonical, dump_yaml, to_dict
-from dreamer4.records import run_record
+from dreamer4.config import Config
+from dreamer4.config_load import dump_yaml
+from dreamer4.errors import ConfigError
+from dreamer4.records import canonical, run_record, to_dict
 from dreamer4.envs.crafter import ACTION_NAMES, CrafterEnv
 from dreamer4.envs.tasks import MILESTONES, PROMPT_LADDER, PromptLadder, Rung, task_id
 from dreamer4.io import atomic_write_json

@@ -24,7 +24,9 @@ from typing import Any, Sequence
 
 import yaml
 
-from dreamer4.config import PROFILES, Config, ConfigError, load_config
+from dreamer4.config import PROFILES, Config
+from dreamer4.config_load import load_config
+from dreamer4.errors import ConfigError
 from dreamer4.envs.tasks import MILESTONES
 
 SPEC = Path(__file__).resolve().parents[2] / "ablations" / "diamond.yaml"

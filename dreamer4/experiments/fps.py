@@ -32,7 +32,9 @@ import time
 from dataclasses import dataclass
 from typing import Iterable
 
-from dreamer4.config import Config, canonical, load_config, to_dict
+from dreamer4.config import Config
+from dreamer4.config_load import load_config
+from dreamer4.records import canonical, to_dict
 
 FPS_STEPS = 4  # K of the gated FPS (the final design's K)
 MODEL_SECTIONS = ("dynamics", "tokenizer", "objective", "sampling")  # what the FPS model is built from

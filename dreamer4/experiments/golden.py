@@ -38,7 +38,9 @@ from pathlib import Path
 
 import yaml
 
-from dreamer4.config import REPO_ROOT, Config, ConfigError, load_config
+from dreamer4.config import REPO_ROOT, Config
+from dreamer4.config_load import load_config
+from dreamer4.errors import ConfigError
 
 RECIPE = REPO_ROOT / "recipes" / "golden.yaml"
 RECIPE_KEYS = {"version", "profile", "base", "domains", "tokenizer", "pretrain", "finetune", "eval", "protocol",
@@ -148,7 +150,7 @@ def _log(msg: str) -> None:
 
 
 def _trained(run_dir: Path, cfg: Config) -> bool:
-    from dreamer4.config import config_hash
+    from dreamer4.records import config_hash
 
     path = run_dir / "results.json"
     return (path.is_file() and (run_dir / "checkpoints" / "last.pt").is_file()

@@ -39,7 +39,8 @@ from typing import Callable
 
 import torch
 
-from dreamer4.config import Config, load_config
+from dreamer4.config import Config
+from dreamer4.config_load import load_config
 
 # The run length of every training stage: a handful of steps, one eval and one checkpoint at the end.
 RUN = ["train.steps=4", "train.eval_every=4", "train.ckpt_every=4", "train.log_every=4", "optim.warmup_steps=1"]

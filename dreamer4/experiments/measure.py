@@ -50,7 +50,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from dreamer4.config import Config, LoaderConfig, OptimConfig, config_hash, load_config
+from dreamer4.config import Config, LoaderConfig, OptimConfig
+from dreamer4.config_load import load_config
+from dreamer4.records import config_hash
 from dreamer4.metrics.fvd import CLIP_LEN
 
 if TYPE_CHECKING:

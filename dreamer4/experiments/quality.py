@@ -447,7 +447,7 @@ def make_smoke_model(out: str | Path | None = None, work: str | Path | None = No
     context, actions and sampler. Returns the cards."""
     import tempfile
 
-    from dreamer4.config import load_config
+    from dreamer4.config_load import load_config
     from dreamer4.data.collect import collect
     from dreamer4.train.dynamics import train_dynamics
     from dreamer4.train.encode import encode_dataset

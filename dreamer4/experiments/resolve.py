@@ -17,7 +17,9 @@ import dataclasses
 import typing
 from typing import Any
 
-from dreamer4.config import Config, ConfigError, _closest, load_config, merge, validate
+from dreamer4.config import Config, validate
+from dreamer4.config_load import closest_keys, load_config, merge
+from dreamer4.errors import ConfigError
 from dreamer4.experiments.spec import Op, ResolvedRow, Spec, SpecError, SweepPoint, _fail, _nest, _number
 
 
@@ -147,7 +149,7 @@ def select(rows: list[ResolvedRow], ids: typing.Iterable[str] | None) -> list[Re
     known = [r.id for r in rows]
     for rid in ids:
         if rid not in known:
-            raise SpecError(f"unknown row {rid!r}; {_closest(rid, known)}")
+            raise SpecError(f"unknown row {rid!r}; {closest_keys(rid, known)}")
     return [r for r in rows if r.id in ids]
 
 

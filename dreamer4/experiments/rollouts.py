@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamer4.config import Config, ConfigError
+from dreamer4.config import Config
+from dreamer4.errors import ConfigError
 from dreamer4.experiments.windows import generate_pixels, holdout_windows, tokenizer_ceiling
 from dreamer4.records import run_record
 from dreamer4.io import atomic_write_bytes, atomic_write_json, atomic_write_text

@@ -11,7 +11,7 @@ spec into one validated `Config` per row, `format_rows` prints them (`dreamer4 s
 Resolution at a profile:  profile config → `base` → `profiles.<profile>` → row 1 → row 2 → …
 
 Override values (dotted leaf keys of `dreamer4.config.Config`):
-- a literal: set the field (type-checked by `dreamer4.config.merge`);
+- a literal: set the field (type-checked by `dreamer4.config_load.merge`);
 - an operator mapping, evaluated against the *parent* (the previous row's resolved config; for
   `base`, the profile config), so the order of keys inside a row never matters:
     {times: n}               parent's value × n
@@ -39,7 +39,10 @@ from typing import Any
 
 import yaml
 
-from dreamer4.config import PROFILES, Config, ConfigError, _closest, config_hash, merge
+from dreamer4.config import PROFILES, Config
+from dreamer4.config_load import closest_keys, merge
+from dreamer4.errors import ConfigError
+from dreamer4.records import config_hash
 
 # Metrics a spec may declare (its table columns), and which direction is better.
 METRICS = {"train_step_s": "lower", "fps": "higher", "fvd": "lower", "kvd": "lower"}
@@ -145,7 +148,7 @@ class Spec:
         for r in self.rows:
             if r.id == row_id:
                 return r
-        raise SpecError(f"{self.path}: no row {row_id!r}; {_closest(row_id, self.ids)}")
+        raise SpecError(f"{self.path}: no row {row_id!r}; {closest_keys(row_id, self.ids)}")
 
 
 @dataclass(frozen=True)
@@ -196,7 +199,7 @@ def _check_keys(data: Any, valid: tuple[str, ...], where: str, required: tuple[s
         _fail(where, f"expected a mapping with keys {', '.join(valid)}, got {data!r}")
     for key in data:
         if key not in valid:
-            _fail(where, f"unknown key {key!r}; {_closest(str(key), valid)}")
+            _fail(where, f"unknown key {key!r}; {closest_keys(str(key), valid)}")
     for key in required:
         if key not in data:
             _fail(where, f"missing required key {key!r}")
@@ -297,7 +300,7 @@ def _parse_seeds(data: Any, where: str) -> dict:
     for name, seeds in per_profile.items():
         key = f"{where}: seeds" + (f".{name}" if name != "*" else "")
         if name != "*" and name not in PROFILES:
-            _fail(key, f"unknown profile {name!r}; {_closest(str(name), PROFILES)}")
+            _fail(key, f"unknown profile {name!r}; {closest_keys(str(name), PROFILES)}")
         if not isinstance(seeds, list) or not seeds:
             _fail(key, f"expected a non-empty list of distinct integer seeds ≥ 0, got {seeds!r}")
         for s in seeds:
@@ -323,7 +326,7 @@ def _parse_budget(data: Any, where: str) -> dict:
             except ValueError:
                 pass
         if name not in PROFILES:
-            _fail(f"{where}: budget", f"unknown profile {name!r}; {_closest(str(name), PROFILES)}")
+            _fail(f"{where}: budget", f"unknown profile {name!r}; {closest_keys(str(name), PROFILES)}")
         if not _number(flops) or flops <= 0:
             _fail(f"{where}: budget.{name}", f"expected a positive number of FLOPs, got {flops!r}")
     return {name: float(flops) for name, flops in data.items()}
@@ -390,7 +393,7 @@ def load_spec(path: str | Path) -> Spec:
     profiles = {}
     for name, overrides in profiles_data.items():
         if name not in PROFILES:
-            _fail(f"{where}: profiles", f"unknown profile {name!r}; {_closest(str(name), PROFILES)}")
+            _fail(f"{where}: profiles", f"unknown profile {name!r}; {closest_keys(str(name), PROFILES)}")
         profiles[name] = _parse_overrides(overrides, f"{where}: profiles.{name}")
 
     sweep = None
@@ -444,7 +447,7 @@ def load_spec(path: str | Path) -> Spec:
             for ref in (k.row, k.vs):
                 rid, at = split_ref(ref)
                 if rid not in seen:
-                    _fail(cwhere, f"unknown row {rid!r}; {_closest(rid, seen)}")
+                    _fail(cwhere, f"unknown row {rid!r}; {closest_keys(rid, seen)}")
                 if sweep and (at is None or at not in sweep_values):
                     _fail(cwhere, f"row reference {ref!r}: this spec sweeps {sweep.key}, so name one point "
                                   f"as row@value with value in {', '.join(map(str, sweep.values))}")

@@ -13,7 +13,7 @@ import functools
 
 import torch
 
-from dreamer4.config import load_config
+from dreamer4.config_load import load_config
 from dreamer4.play.session import StartContexts
 from dreamer4.world_model import WorldModel, _build, _frozen
 

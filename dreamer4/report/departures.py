@@ -26,7 +26,8 @@ from typing import Any
 
 import yaml
 
-from dreamer4.config import REPO_ROOT, Config, load_config
+from dreamer4.config import REPO_ROOT, Config
+from dreamer4.config_load import load_config
 from dreamer4.io import atomic_write_text
 
 DATA = Path("docs/departures.yaml")

@@ -136,7 +136,7 @@ def _diamond_lines(profile: str, results: Path) -> list[str]:
     if not path.is_file():
         return lines + [f"No results: run `make table-diamond PROFILE={profile}`.", ""]
     data = json.loads(path.read_text())
-    from dreamer4.config import config_hash
+    from dreamer4.records import config_hash
     from dreamer4.experiments.diamond_spec import load_spec, row_config
     from dreamer4.experiments.results import read_result
 

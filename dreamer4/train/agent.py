@@ -54,7 +54,8 @@ from dreamer4.agent import losses as L
 from dreamer4.agent.heads import AgentModel, load_agent, num_params
 from dreamer4.agent.imagination import imagination_loss, rollout
 from dreamer4.agent.policy import observation_signal
-from dreamer4.config import Config, ConfigError
+from dreamer4.config import Config
+from dreamer4.errors import ConfigError
 from dreamer4.records import run_record
 from dreamer4.data.episodes import DatasetError
 from dreamer4.objectives import corrupt, dynamics_loss

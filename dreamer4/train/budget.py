@@ -23,7 +23,9 @@ import math
 
 import torch
 
-from dreamer4.config import Config, ConfigError, to_dict
+from dreamer4.config import Config
+from dreamer4.errors import ConfigError
+from dreamer4.records import to_dict
 
 
 def _count(cfg: Config, T: int, single: bool) -> int:

@@ -48,7 +48,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from dreamer4.config import ConfigError
+from dreamer4.errors import ConfigError
 
 MODES = ("none", "ddp", "fsdp")
 FSDP_PROFILES = ("gpu", "paper")  # `train.parallel=auto` shards at these profiles

@@ -43,7 +43,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamer4.config import Config, ConfigError, check_context_lengths
+from dreamer4.config import Config, check_context_lengths
+from dreamer4.errors import ConfigError
 from dreamer4.records import run_record
 from dreamer4.dynamics import DynamicsModel
 from dreamer4.objectives import dynamics_loss

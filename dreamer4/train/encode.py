@@ -28,7 +28,10 @@ import numpy as np
 import torch
 import yaml
 
-from dreamer4.config import Config, ConfigError, config_hash, merge, TokenizerConfig
+from dreamer4.config import Config, TokenizerConfig
+from dreamer4.config_load import merge
+from dreamer4.errors import ConfigError
+from dreamer4.records import config_hash
 from dreamer4.io import atomic_write_bytes, atomic_write_json
 from dreamer4.tokenizer import Tokenizer
 from dreamer4.train.checkpoint import load_checkpoint

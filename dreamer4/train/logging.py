@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dreamer4.config import ConfigError
+from dreamer4.errors import ConfigError
 from dreamer4.io import atomic_write_json, atomic_write_text
 from dreamer4.train.distributed import is_main
 
@@ -113,7 +113,8 @@ class RunDir:
         self.config_path = self.path / "config.yaml"
 
     def open(self, cfg: Any) -> MetricsLog:
-        from dreamer4.config import config_hash, dump_yaml
+        from dreamer4.config_load import dump_yaml
+        from dreamer4.records import config_hash
 
         if is_main():
             self.path.mkdir(parents=True, exist_ok=True)
