@@ -325,7 +325,8 @@ class AgentConfig:
     # frame (its only terminal one) counts 1/T of an interior frame. "step": each frame weighted by
     # T / (windows covering it), so every recorded step counts once in expectation (exact for uniform
     # windows, which the extra source's all are) and the head's base rate is the per-step death rate.
-    continuation_weight: Literal["window", "step"] = "window"
+    # Default "step" since 2026-12-24 (its probe: termination rate ×0.23 of the data's, "window" ×0.03).
+    continuation_weight: Literal["window", "step"] = "step"
     gamma: float = 0.997  # discount γ (eq:val)
     lam: float = 0.95  # λ of the λ-returns; the paper does not state it: DreamerV3's 0.95
     pmpo_alpha: float = 0.5  # α: weight of the positive-advantage set (eq:pol)

@@ -52,8 +52,9 @@ ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spat
 # golden rows, evaluations), hashed there at a fixed value — the one every such result was stored with
 # — so that changing their default leaves those results current. Agent-side hashes
 # (`config_hash(cfg, agent=True)`: Phase 2 / Phase 3 runs and diamond rows) hash the real value.
-# reward_items: default "relevant" until 2026-12-18, now "all" (issue 20).
-WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant"}}
+# reward_items: default "relevant" until 2026-12-18, now "all" (issue 20); continuation_weight: "window"
+# until 2026-12-24, now "step".
+WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant", "continuation_weight": "window"}}
 
 
 def _sections(d: dict, cls: type, target: type) -> list[dict]:
@@ -86,11 +87,12 @@ def canonical(d: dict, cls: type | None = None) -> dict:
 def config_hash(cfg: Any, *, agent: bool = False) -> str:
     """Short stable hash of the resolved config (canonical JSON), without `EXECUTION_ONLY` fields.
     `agent=False` (every world-model result): `WORLD_MODEL_BLIND` fields at their fixed value."""
-    d = canonical(to_dict(cfg), type(cfg))
-    if not agent:
+    d = to_dict(cfg)
+    if not agent:  # pinned before `canonical`, which then drops a pinned ADDED_LATER field as stored results did
         for target, pinned in WORLD_MODEL_BLIND.items():
             for sub in _sections(d, type(cfg), target):
                 sub.update({k: v for k, v in pinned.items() if k in sub})
+    d = canonical(d, type(cfg))
     blob = json.dumps(d, sort_keys=True, separators=(",", ":"), default=list)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 

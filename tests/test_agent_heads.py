@@ -304,7 +304,8 @@ def test_trained_continuation_head_predicts_the_terminal_frame_itself():
     terminal[1, 5] = True
     batch = {"relevant": torch.tensor([True, False]), "action": torch.zeros(2, T, dtype=torch.long),
              "action_mask": torch.ones(2, T, dtype=torch.bool), "task_reward": torch.zeros(2, T),
-             "single_image": torch.tensor([False, False]), "terminal": terminal}
+             "single_image": torch.tensor([False, False]), "terminal": terminal,
+             "coverage": torch.full((2, T), T)}  # every frame in T windows: both weightings agree
     opt = torch.optim.Adam(model.heads.continuation.parameters(), lr=5e-2)
     for _ in range(150):
         terms, metrics = agent_terms(model, h, batch, cfg)
@@ -357,7 +358,8 @@ def _routing_batch(cfg, seed=0):
             "terminal": torch.rand(B, T, generator=g) < 0.2,
             "relevant": torch.tensor([True, False, False, False, False]),
             "single_image": torch.tensor([False, False, True, False, False]),
-            "extra": torch.tensor([False, False, False, True, True])}
+            "extra": torch.tensor([False, False, False, True, True]),
+            "coverage": torch.randint(1, T + 1, (B, T), generator=g)}  # windows covering each frame (≤ T)
 
 
 @pytest.mark.parametrize("reward_items", ["all", "relevant"])

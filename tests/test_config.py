@@ -9,7 +9,7 @@ import pytest
 from dreamer4.config import PROFILES, Config
 from dreamer4.config_load import load_config, merge, parse_overrides
 from dreamer4.errors import ConfigError
-from dreamer4.records import config_hash, provenance, run_record
+from dreamer4.records import canonical, config_hash, provenance, run_record, to_dict
 
 
 @pytest.mark.parametrize("profile", PROFILES)
@@ -108,6 +108,18 @@ def test_world_model_hashes_are_blind_to_agent_fields_that_changed_default():
     assert config_hash(cfg) == config_hash(relevant)
     assert config_hash(cfg, agent=True) != config_hash(relevant, agent=True)
     assert config_hash(cfg) != config_hash(merge(cfg, {"agent": {"gamma": 0.9}}))  # only the pinned field
+
+
+def test_world_model_hashes_are_blind_to_the_continuation_weight_default():
+    # continuation_weight became "step" (an ADDED_LATER field whose old value "window" was dropped from the
+    # hash): a world-model hash equals the one of a config at "window", the hash every stored result has.
+    cfg = load_config("smoke")
+    window = merge(cfg, {"agent": {"continuation_weight": "window"}})
+    assert cfg.agent.continuation_weight == "step"
+    assert config_hash(cfg) == config_hash(window)
+    assert config_hash(cfg, agent=True) != config_hash(window, agent=True)
+    stored = canonical(to_dict(window))  # what a result stored before the field existed hashes as
+    assert "continuation_weight" not in stored["agent"]
 
 
 def test_an_agent_run_folder_refuses_another_reward_mixture(tmp_path):

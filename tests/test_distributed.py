@@ -27,8 +27,11 @@ from dreamer4.errors import ConfigError
 
 WORLD = 2
 B = 4  # global batch: 2 rows per rank
+# fp32 whatever `auto` resolves to here: the equivalence is exact up to fp32 rounding only, while bf16
+# autocast rounds each rank's half-batch activations differently from the full batch's (a 5e-2 parameter
+# gap after 4 steps on an AVX-512 BF16 CPU). The bf16 path has its own forced smoke tests.
 OVERRIDES = ["train.steps=4", "train.ckpt_every=2", "train.eval_every=2", "train.log_every=1",
-             "train.threads=1", "optim.warmup_steps=1", "optim.lr=0.001", f"tokenizer.batch_size={B}",
+             "train.threads=1", "train.precision=fp32", "optim.warmup_steps=1", "optim.lr=0.001", f"tokenizer.batch_size={B}",
              "tokenizer.mask_prob_max=0.0", "tokenizer.lpips_weight=0.2", "tokenizer.lpips_backbone=random"]
 
 
