@@ -115,3 +115,61 @@ def test_the_shipped_recipe_resolves():
     assert recipe.domains == ["overworld", "nether"] and len(recipe.seeds) >= 3
     assert recipe.config("pretrain", control="no_actions").loader.action_label_frac == 0.0
     assert not recipe.config("pretrain").objective.shortcut and recipe.config("finetune").objective.shortcut
+
+
+def test_the_control_run_writes_the_seeds_table_with_the_paired_gap(trained):
+    root, recipe, _ = trained
+    G.run(recipe, seeds=[0], results=root / "results", control="no_actions")  # scored already: skips
+    base = root / "results/dynamics/smoke/golden"
+    summary = json.loads((base / "seeds.json").read_text())
+    assert summary["seeds"] == [0] and len(summary["controls"]) == 4
+    own = json.loads((base / "seed0/nether-sampled/rollouts.json").read_text())["continuation"]["model"]
+    ctl = json.loads((base / "seed0-no_actions/nether-sampled/rollouts.json").read_text())["continuation"]["model"]
+    gap = summary["controls"]["seed0-no_actions/nether-sampled"]
+    assert gap["gap_db"] == pytest.approx(
+        sum(a - b for a, b in zip(own["psnr_per_window"], ctl["psnr_per_window"])) / len(own["psnr_per_window"]))
+    assert "seed0-no_actions/nether-sampled" in (base / "seeds.md").read_text()
+
+
+def _rollouts(gain: float, copy: list[float]) -> dict:
+    model = [c + gain for c in copy]
+    return {"continuation": {"psnr_gain_db": gain, "psnr_gain_ci95": [gain - 1, gain + 1],
+                             "model": {"psnr": sum(model) / len(model), "psnr_per_window": model},
+                             "copy_last_frame": {"psnr": sum(copy) / len(copy), "psnr_per_window": copy}}}
+
+
+def _write(root, name: str, record: dict) -> None:
+    path = root / "dynamics/small/golden" / name / "overworld-mean/rollouts.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(record))
+
+
+def test_seeds_table_reports_the_mean_over_seeds_with_a_t_interval(tmp_path):
+    from scipy import stats
+
+    from dreamer4.report.golden import write_table
+
+    copy = [20.0, 21.0, 19.0]
+    for seed, gain in enumerate([0.5, 1.0, 2.1]):
+        _write(tmp_path, f"seed{seed}", _rollouts(gain, copy))
+    _write(tmp_path, "seed1-no_actions", _rollouts(-0.5, copy))  # 1.5 dB below seed 1 on every window
+    write_table(tmp_path, "small")
+    summary = json.loads((tmp_path / "dynamics/small/golden/seeds.json").read_text())
+    row = summary["table"]["overworld-mean"]
+    half = stats.t.ppf(0.975, 2) * stats.tstd([0.5, 1.0, 2.1]) / 3 ** 0.5
+    assert row["gain_mean_db"] == pytest.approx(1.2)
+    assert row["gain_ci95_seeds"] == pytest.approx([1.2 - half, 1.2 + half])
+    gap = summary["controls"]["seed1-no_actions/overworld-mean"]
+    assert gap["gap_db"] == pytest.approx(1.5) and gap["ci95"] == pytest.approx([1.5, 1.5])
+    assert gap["windows_model_better"] == 3
+
+
+def test_a_control_scored_on_other_windows_is_an_error(tmp_path):
+    from dreamer4.report.golden import write_table
+
+    _write(tmp_path, "seed0", _rollouts(1.0, [20.0, 21.0]))
+    _write(tmp_path, "seed0-no_actions", _rollouts(0.0, [20.0, 22.0]))
+    with pytest.raises(ConfigError, match="different windows"):
+        write_table(tmp_path, "small")
+    with pytest.raises(ConfigError, match="no scored golden seed"):
+        write_table(tmp_path / "empty", "small")

@@ -277,7 +277,9 @@ def run(recipe_path: str | Path = RECIPE, seeds: list[int] | None = None, export
         if export_to is not None and seed == seeds[0]:
             export(recipe, seed, paths, out[seed], Path(export_to))
             _log(f"seed {seed}: exported → {export_to}")
-    _log(f"done in {time.perf_counter() - t0:.0f}s")
+    from dreamer4.report.golden import write_table
+
+    _log(f"done in {time.perf_counter() - t0:.0f}s; seeds table → {write_table(results, recipe.raw['profile'])}")
     return out
 
 
@@ -293,3 +295,13 @@ def add_parser(sub) -> None:
     t.add_argument("--control", default=None, metavar="NAME",
                    help="train and score the recipe's control NAME of each seed instead (e.g. no_actions)")
     t.set_defaults(func=lambda a: run(a.recipe, a.seeds, a.export, a.results, a.control))
+    tab = p.add_parser("table", help="every scored seed and control: gains over seeds, controls paired by window")
+    tab.add_argument("--profile", default="small")
+    tab.add_argument("--results", default="results", help="results root (default: %(default)s)")
+    tab.set_defaults(func=lambda a: print(_table(a.results, a.profile)))
+
+
+def _table(results: str, profile: str) -> str:
+    from dreamer4.report.golden import write_table
+
+    return write_table(results, profile).read_text()

@@ -118,6 +118,16 @@ def mean_interval(values: list[float], level: float = 0.95) -> tuple[float, floa
     return mean, half
 
 
+def bootstrap_mean(x, seed: int, resamples: int = 1000) -> tuple[float, list[float]]:
+    """Mean of the values x and its 95% percentile-bootstrap interval (resampled with `seed`)."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=float)
+    rng = np.random.default_rng(seed)
+    boot = [x[rng.integers(len(x), size=len(x))].mean() for _ in range(resamples)]
+    return float(x.mean()), [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
+
+
 def _mean_metrics(per_seed: list[dict], names: tuple[str, ...]) -> dict:
     """The first seed's metrics with every metric in `names` (and its N) replaced by the seed mean,
     plus `<name>_ci95` (half-width) and `<name>_per_seed`."""

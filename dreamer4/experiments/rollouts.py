@@ -36,6 +36,7 @@ import torch
 
 from dreamer4.config import Config
 from dreamer4.errors import ConfigError
+from dreamer4.experiments.results import bootstrap_mean
 from dreamer4.experiments.windows import generate_pixels, holdout_windows, tokenizer_ceiling
 from dreamer4.records import run_record
 from dreamer4.io import atomic_write_bytes, atomic_write_json, atomic_write_text
@@ -79,11 +80,11 @@ def continuation_check(model, tok, cfg: Config, win, batch: int) -> tuple[dict, 
     model_s, copy_s = _scores(gen, truth), _scores(copy, truth)
     ceiling = tokenizer_ceiling(tok, win, batch)[win.domain[0]]
     gap = np.asarray(model_s["psnr_per_window"]) - np.asarray(copy_s["psnr_per_window"])
-    mean, ci = _bootstrap_mean(gap, cfg.seed)
+    mean, ci = bootstrap_mean(gap, cfg.seed)
     # Post-hoc (added after a result hinged on it): a copied frame identical to the recorded one scores
     # the 100 dB cap, so one static window can outweigh the rest; report the gain without such windows.
     exact = (copy == truth).all(axis=(2, 3, 4)).any(axis=1)  # (N,) some copied frame is exact
-    rest_mean, rest_ci = _bootstrap_mean(gap[~exact], cfg.seed) if (~exact).any() else (None, None)
+    rest_mean, rest_ci = bootstrap_mean(gap[~exact], cfg.seed) if (~exact).any() else (None, None)
     return {"windows": len(win.ids), "context": win.context, "horizon": win.horizon, "generate_s": gen_s,
             "actions": with_actions(cfg),
             "model": model_s, "copy_last_frame": copy_s,
@@ -92,13 +93,6 @@ def continuation_check(model, tok, cfg: Config, win, batch: int) -> tuple[dict, 
             "windows_model_better": int((gap > 0).sum()), "beats_copy_last_frame": bool(ci[0] > 0),
             "post_hoc": {"psnr_gain_median_db": float(np.median(gap)), "windows_copy_exact": int(exact.sum()),
                          "psnr_gain_db_without_exact": rest_mean, "psnr_gain_ci95_without_exact": rest_ci}}, gen
-
-
-def _bootstrap_mean(x: np.ndarray, seed: int, resamples: int = 1000) -> tuple[float, list[float]]:
-    """Mean of x and its 95% percentile-bootstrap interval."""
-    rng = np.random.default_rng(seed)
-    boot = [x[rng.integers(len(x), size=len(x))].mean() for _ in range(resamples)]
-    return float(x.mean()), [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
 
 
 def long_rollout_check(model, tok, cfg: Config, win, batch: int) -> tuple[dict, np.ndarray]:
