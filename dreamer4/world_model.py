@@ -110,6 +110,12 @@ def read_card(bundle: str | Path, part: str) -> dict:
     return card
 
 
+def card_config(bundle: str | Path, part: str = "dynamics") -> Config:
+    """The config a bundle's part was trained with, from its card alone (checked against the card's
+    hash; the weights are not read)."""
+    return _card_config(read_card(bundle, part), Path(bundle) / f"{part}.json")
+
+
 def _load_part(bundle: Path, part: str, cfg: Config, card: dict, device) -> torch.nn.Module:
     path = bundle / f"{part}.pt"
     if not path.is_file():

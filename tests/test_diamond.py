@@ -330,3 +330,9 @@ def test_smoke_pipeline_end_to_end(tmp_path):
     assert rec["world_model"]["source"] == str(bundle) and rec["world_model"]["dynamics_sha256"] == card["sha256"]
     assert rep["world_model"]["dynamics_config_hash"] == card["config_hash"]
     assert "/world_models/" in rec["checkpoint"]  # its own agent runs, beside the bundle's unpacked weights
+    # what the scorecard reconstructs without the runs (`row_configs` reads the bundle's card only) is the
+    # config the harness ran, section for section
+    _, cfgs = S.row_configs(S.load_spec(), "smoke", overrides + [f"diamond.world_model={bundle}"])
+    secs = S.result_sections(S.load_spec().row("wm_bc"))
+    assert S.config_sections(rec["config"], secs) == S.config_sections(S.seeded(cfgs["wm_bc"], 0), secs)
+    assert S.config_sections(rec["config"], secs) != S.config_sections(S.seeded(cfgs["wm_bc"], 1), secs)

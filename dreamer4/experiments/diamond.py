@@ -63,12 +63,23 @@ import numpy as np
 from dreamer4.config import Config
 from dreamer4.config_load import dump_yaml
 from dreamer4.errors import ConfigError
-from dreamer4.records import canonical, run_record, to_dict
+from dreamer4.records import run_record
 from dreamer4.envs.crafter import ACTION_NAMES, CrafterEnv
 from dreamer4.envs.tasks import MILESTONES, PROMPT_LADDER, PromptLadder, Rung, task_id
 from dreamer4.io import atomic_write_json
 from dreamer4.experiments.diamond_report import aggregate, summarize, wilson, write_tables  # noqa: F401 (re-exported)
-from dreamer4.experiments.diamond_spec import LEARNED, SPEC, Row, Spec, load_spec, row_config, seeded
+from dreamer4.experiments.diamond_spec import (
+    LEARNED,
+    SPEC,
+    STAGE_SECTIONS,
+    Row,
+    Spec,
+    config_sections,
+    load_spec,
+    result_sections,
+    row_configs,
+    seeded,
+)
 
 
 # --------------------------------------------------------------------------- actors
@@ -202,31 +213,13 @@ def play(actors: dict[str, Actor], cfg: Config, seeds: Sequence[int], progress: 
 # --------------------------------------------------------------------------- stages (train what is missing)
 
 
-STAGE_SECTIONS = {
-    "tokenizer": ("tokenizer",),
-    "dynamics": ("tokenizer", "dynamics", "objective"),
-    "agent": ("seed", "tokenizer", "dynamics", "objective", "sampling", "loader", "optim", "train", "agent"),
-    "imagine": ("seed", "tokenizer", "dynamics", "objective", "sampling", "loader", "optim", "train", "agent",
-                "imagine"),
-}
-EVAL_SECTIONS = ("env", "contractor", "diamond")
-
-
-def _sections(cfg: Config | dict, names: Sequence[str]) -> dict:
-    """The named sections of a config (or of a stored result's config dict), as compared: JSON
-    types, fields added since with their default value dropped (`config.canonical`)."""
-    d = json.loads(json.dumps(cfg if isinstance(cfg, dict) else to_dict(cfg), default=list))
-    d = canonical(d)
-    return {k: d.get(k) for k in names}
-
-
 def _check_current(results: Path, cfg: Config, sections: Sequence[str], what: str) -> bool:
     """True when `results` exists and was made with the same config sections; an existing result
     of another config is an error (never mix two configurations silently)."""
     if not results.is_file():
         return False
-    old = _sections(json.loads(results.read_text()).get("config", {}), sections)
-    ours = _sections(cfg, sections)
+    old = config_sections(json.loads(results.read_text()).get("config", {}), sections)
+    ours = config_sections(cfg, sections)
     diff = [k for k in sections if old[k] != ours[k]]
     if diff:
         raise ConfigError(f"{results} ({what}) was made with another config (sections {diff} differ); "
@@ -318,9 +311,6 @@ def ensure_dynamics(cfg: Config, data_dir: Path, latents: Path) -> Path:
 # --------------------------------------------------------------------------- the world model
 
 
-WM_SECTIONS = ("tokenizer", "dynamics", "objective")  # what a bundle's card fixes for every row
-
-
 @dataclasses.dataclass
 class WorldModelChoice:
     """Where the rows' world model comes from (`diamond.world_model`; module docstring)."""
@@ -333,12 +323,6 @@ class WorldModelChoice:
     @property
     def bundled(self) -> bool:
         return self.card_config is not None
-
-    def apply(self, cfg: Config) -> Config:
-        """A row config with the bundle's tokenizer / dynamics / objective sections."""
-        if not self.bundled:
-            return cfg
-        return dataclasses.replace(cfg, **{k: copy.deepcopy(getattr(self.card_config, k)) for k in WM_SECTIONS})
 
 
 def choose_world_model(cfg: Config) -> WorldModelChoice:
@@ -407,10 +391,6 @@ def ensure_imagine(cfg: Config, row: Row, data_dir: Path, latents: Path, agent_c
 # --------------------------------------------------------------------------- evaluation
 
 
-def _eval_sections(row: Row) -> tuple[str, ...]:
-    return EVAL_SECTIONS if row.kind not in LEARNED else STAGE_SECTIONS[row.kind] + EVAL_SECTIONS
-
-
 def seed_file(out: Path, row: Row, seed: int) -> Path:
     return out / row.id / f"seed{seed}.json"
 
@@ -421,10 +401,10 @@ def _is_current(path: Path, spec: Spec, row: Row, cfg: Config, sha: str | None, 
     if not path.is_file() or (row.kind in LEARNED and sha is None):
         return False
     old = json.loads(path.read_text())
-    secs = _eval_sections(row)
+    secs = result_sections(row)
     return (old.get("spec_version") == spec.version and old.get("checkpoint_sha256") == sha
             and _wm_key(old.get("world_model")) == _wm_key(wm)
-            and _sections(old.get("config", {}), secs) == _sections(cfg, secs))
+            and config_sections(old.get("config", {}), secs) == config_sections(cfg, secs))
 
 
 def _wm_key(wm: dict | None) -> tuple | None:
@@ -512,10 +492,8 @@ def run(profile: str = "small", spec_path: str | Path = SPEC, overrides: Sequenc
     if unknown or not run_seeds:
         raise ConfigError(f"seeds {unknown or run_seeds} are not training seeds of {spec.path} "
                           f"(seeds: {list(spec.seeds)})")
-    base = row_config(spec, None, profile, overrides, files)
+    base, cfgs = row_configs(spec, profile, overrides, files)
     choice = choose_world_model(base)
-    base = choice.apply(base)
-    cfgs = {r.id: choice.apply(row_config(spec, r, profile, overrides, files)) for r in spec.rows}
     out = Path(out) if out is not None else Path("results") / "diamond" / profile
     d = base.diamond
     eval_seeds = [d.seed + i for i in range(d.episodes)]

@@ -16,6 +16,7 @@ compares as a ratio better / worse).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import re
@@ -28,6 +29,7 @@ from dreamer4.config import PROFILES, Config
 from dreamer4.config_load import load_config
 from dreamer4.errors import ConfigError
 from dreamer4.envs.tasks import MILESTONES
+from dreamer4.records import canonical, to_dict
 
 SPEC = Path(__file__).resolve().parents[2] / "ablations" / "diamond.yaml"
 ROW_KINDS = ("random", "contractor", "agent", "imagine")
@@ -182,6 +184,60 @@ def row_config(spec: Spec, row: Row | None, profile: str, overrides: Sequence[st
         if row.kind in LEARNED:
             pairs += list(spec.training.get(profile, {}).get(row.kind, ()))
     return load_config(profile, files=files, overrides=_as_overrides(pairs) + list(overrides))
+
+
+STAGE_SECTIONS = {
+    "tokenizer": ("tokenizer",),
+    "dynamics": ("tokenizer", "dynamics", "objective"),
+    "agent": ("seed", "tokenizer", "dynamics", "objective", "sampling", "loader", "optim", "train", "agent"),
+    "imagine": ("seed", "tokenizer", "dynamics", "objective", "sampling", "loader", "optim", "train", "agent",
+                "imagine"),
+}
+EVAL_SECTIONS = ("env", "contractor", "diamond")
+
+
+def config_sections(cfg: Config | dict, names: Sequence[str]) -> dict:
+    """The named sections of a config (or of a stored result's config dict), as compared: JSON
+    types, fields added since with their default value dropped (`config.canonical`)."""
+    d = json.loads(json.dumps(cfg if isinstance(cfg, dict) else to_dict(cfg), default=list))
+    d = canonical(d)
+    return {k: d.get(k) for k in names}
+
+
+def result_sections(row: Row) -> tuple[str, ...]:
+    """The config sections a row's evaluation (seed file) is identified by, beside its checkpoint."""
+    return EVAL_SECTIONS if row.kind not in LEARNED else STAGE_SECTIONS[row.kind] + EVAL_SECTIONS
+
+
+WM_SECTIONS = ("tokenizer", "dynamics", "objective")  # what a bundle's card fixes for every row
+
+
+def world_model_config(cfg: Config) -> Config | None:
+    """The config of the bundle `diamond.world_model` names ("golden": the shipped one of the profile, or
+    a bundle folder), read from its card; None for "runs" (the rows train their own)."""
+    source = cfg.diamond.world_model
+    if source == "runs":
+        return None
+    from dreamer4.world_model import card_config, golden_dir
+
+    return card_config(golden_dir(cfg.profile) if source == "golden" else Path(source))
+
+
+def with_world_model(cfg: Config, wm: Config | None) -> Config:
+    """A row config with the bundle's tokenizer / dynamics / objective sections (`wm`; None: unchanged)."""
+    if wm is None:
+        return cfg
+    return dataclasses.replace(cfg, **{k: copy.deepcopy(getattr(wm, k)) for k in WM_SECTIONS})
+
+
+def row_configs(spec: Spec, profile: str, overrides: Sequence[str] = (),
+                files: Sequence[str | Path] = ()) -> tuple[Config, dict[str, Config]]:
+    """The shared base config and every row's, as the harness runs them (the world model's sections
+    applied; `seeded` gives a learned row's config at a training seed)."""
+    base = row_config(spec, None, profile, overrides, files)
+    wm = world_model_config(base)
+    return with_world_model(base, wm), {r.id: with_world_model(row_config(spec, r, profile, overrides, files), wm)
+                                        for r in spec.rows}
 
 
 def seeded(cfg: Config, seed: int) -> Config:

@@ -136,15 +136,20 @@ def _diamond_lines(profile: str, results: Path) -> list[str]:
     if not path.is_file():
         return lines + [f"No results: run `make table-diamond PROFILE={profile}`.", ""]
     data = json.loads(path.read_text())
-    from dreamer4.records import config_hash
-    from dreamer4.experiments.diamond_spec import load_spec, row_config
+    from dreamer4.experiments.diamond_spec import (LEARNED, config_sections, load_spec, result_sections,
+                                                   row_configs, seeded)
     from dreamer4.experiments.results import read_result
 
     spec = load_spec()
+    _, cfgs = row_configs(spec, profile)  # as the harness runs them: the world model's sections applied
     stale, records = [], []
     for row in spec.rows:
         rec = read_result(results / "diamond" / profile / f"{row.id}.json")
-        if rec is None or rec.get("config_hash") != config_hash(row_config(spec, row, profile)):
+        # current as the harness decides (`diamond._is_current`) but for the checkpoint hashes, which need
+        # the local runs: the config sections that identify the row, at its file's first seed
+        cfg = seeded(cfgs[row.id], (rec.get("seeds") or [0])[0]) if rec and row.kind in LEARNED else cfgs[row.id]
+        secs = result_sections(row)
+        if rec is None or config_sections(rec.get("config", {}), secs) != config_sections(cfg, secs):
             stale.append(row.id)
         elif rec:
             records.append(rec)
