@@ -136,6 +136,20 @@ def code_version() -> tuple[str | None, bool | None]:
     return _git("rev-parse", "HEAD"), (bool(status) if status is not None else None)
 
 
+@functools.lru_cache(maxsize=None)
+def source_fingerprint() -> str:
+    """sha256 (16 hex) of the package's own source (every `dreamer4/**/*.py`, path and bytes) and the
+    torch version: the identity of "the same code" for caches of derived quantities (FLOP counts),
+    exact where a git commit is not (a dirty tree) and cheap (read once per process)."""
+    import torch
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256(torch.__version__.encode())
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
 def provenance(extra: dict | None = None) -> dict:
     """Where a result came from: code version, libraries, machine."""
     import torch

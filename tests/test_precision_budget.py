@@ -10,6 +10,7 @@ import torch
 
 from dreamer4.config_load import load_config
 from dreamer4.errors import ConfigError
+from dreamer4.records import source_fingerprint
 from dreamer4.train import budget as B
 from dreamer4.train import precision as P
 
@@ -99,6 +100,27 @@ def test_flop_count_scales_with_batch_and_objective():
     forward = counter.get_total_flops()
     per_seq = B._count(cfg_df, T, False)
     assert per_seq == pytest.approx(3 * forward, rel=0.02)
+
+
+def test_flop_counts_are_shared_on_disk_for_one_code_version(tmp_path, monkeypatch):
+    cfg = load_config("smoke", overrides=[f"runs_dir={tmp_path}/runs", "loader.long_every=0"])
+    calls = []
+    monkeypatch.setattr(B, "_step_flops", lambda c: calls.append(1) or 123.0)
+    monkeypatch.setattr(B, "_FLOPS", {})
+    assert B.dynamics_step_flops(cfg) == 123.0 and len(calls) == 1
+    cache = tmp_path / "runs" / B.CACHE_FILE
+    assert json.loads(cache.read_text())["fingerprint"] == source_fingerprint()
+    monkeypatch.setattr(B, "_FLOPS", {})  # another process of the same code: read, not counted
+    assert B.dynamics_step_flops(cfg) == 123.0 and len(calls) == 1
+    other = load_config("smoke", overrides=[f"runs_dir={tmp_path}/runs", "loader.long_every=0", "loader.batch_size=8"])
+    assert B.dynamics_step_flops(other) == 123.0 and len(calls) == 2  # another shape: counted, added
+    assert len(json.loads(cache.read_text())["counts"]) == 2
+    for stale in ({"fingerprint": "another-version", "counts": json.loads(cache.read_text())["counts"]}, "{trunc"):
+        cache.write_text(stale if isinstance(stale, str) else json.dumps(stale))
+        monkeypatch.setattr(B, "_FLOPS", {})
+        assert B.dynamics_step_flops(cfg) == 123.0 and len(calls) == 3  # other code or a broken file: recounted
+        calls.pop()
+    assert json.loads(cache.read_text())["fingerprint"] == source_fingerprint()
 
 
 def test_budget_gives_steps_and_refuses_less_than_warmup():

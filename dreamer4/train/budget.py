@@ -18,14 +18,17 @@ schedule's mean over one period of `loader.long_every` (T1 short batches, every 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
+from pathlib import Path
 
 import torch
 
 from dreamer4.config import Config
 from dreamer4.errors import ConfigError
-from dreamer4.records import to_dict
+from dreamer4.io import atomic_write_json
+from dreamer4.records import source_fingerprint, to_dict
 
 
 def _count(cfg: Config, T: int, single: bool) -> int:
@@ -65,14 +68,37 @@ def _shape_key(cfg: Config) -> str:
 
 
 _FLOPS: dict[str, float] = {}  # shape key → FLOPs per step, per process (counting builds models)
+CACHE_FILE = "flop-counts.json"  # in the runs folder: counts shared by the processes of one code version
 
 
 def dynamics_step_flops(cfg: Config) -> float:
-    """Mean training FLOPs per optimizer step of the dynamics model under `cfg` (module docstring)."""
+    """Mean training FLOPs per optimizer step of the dynamics model under `cfg` (module docstring).
+    Counting builds and steps real models (seconds per count, minutes per spec), so counts are kept
+    per process and in `<runs_dir>/flop-counts.json`, valid for one `source_fingerprint` (the
+    package's source and torch version): the parallel jobs, `cascade table` and `cascade compare`
+    of one `make` target count each shape once between them."""
     key = _shape_key(cfg)
     if key not in _FLOPS:
-        _FLOPS[key] = _step_flops(cfg)
+        path = cfg.path(cfg.runs_dir) / CACHE_FILE
+        digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+        counts = _read_cache(path)
+        if digest not in counts:
+            counts = {**_read_cache(path), digest: _step_flops(cfg)}  # re-read: another job may have added some
+            atomic_write_json(path, {"fingerprint": source_fingerprint(), "counts": counts})
+        _FLOPS[key] = counts[digest]
     return _FLOPS[key]
+
+
+def _read_cache(path: Path) -> dict[str, float]:
+    """The counts stored for this code version (none for another version, or an unreadable file)."""
+    try:
+        stored = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(stored, dict) or stored.get("fingerprint") != source_fingerprint():
+        return {}
+    counts = stored.get("counts")
+    return {k: float(v) for k, v in counts.items() if isinstance(v, (int, float))} if isinstance(counts, dict) else {}
 
 
 def _step_flops(cfg: Config) -> float:
