@@ -8,7 +8,7 @@ ARGS    ?=
 SPEC    ?= ablations/cascade.yaml
 # Results root of the experiment targets: a fresh folder reproduces beside the committed results/.
 RESULTS ?= results
-# Processes measuring seed groups at once (one thread each: one per core on a 2-core machine).
+# Processes measuring (row, seed) pairs at once, as a work queue (one thread each: one per core on a 2-core machine).
 JOBS    ?= 2
 STAMP   := .venv/.installed
 

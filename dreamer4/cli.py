@@ -208,7 +208,7 @@ def _cmd_cascade_run(args):
             run_parallel(argv, seeds, args.jobs)
             return
         run_cascade(args.profile, spec, rows, measure, stages=stages, overrides=args.overrides,
-                    results_root=args.results, seeds=args.seeds or None)
+                    results_root=args.results, seeds=args.seeds or None, claims=args.claims)
     except NotImplementedError as e:
         print(f"dreamer4: {e}", file=sys.stderr)
         raise SystemExit(3) from None
@@ -355,7 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
                    help="only these of the spec's seeds (default: all of them)")
     r.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="measure seed groups in N processes at once, after the shared stages (default: 1)")
+                   help="measure the pairs in N processes at once, after the shared stages (default: 1)")
+    r.add_argument("--claims", default=None, help=argparse.SUPPRESS)  # --jobs's work queue (cascade.run_parallel)
     r.add_argument("--measure", default=None, metavar="MODULE:FUNC",
                    help="measure implementation (default: dreamer4.experiments.cascade.DEFAULT_MEASURE)")
     r.add_argument("--stages", default=None, metavar="MODULE:NAME",

@@ -17,8 +17,8 @@ from dreamer4.experiments.cascade import (
     Placeholder,
     Stage,
     placeholder_measure,
+    claim,
     run_cascade,
-    seed_groups,
 )
 from dreamer4.experiments.results import seed_path
 from dreamer4.experiments.spec import load_spec
@@ -208,14 +208,23 @@ def test_cli_cascade_run_placeholder_exits_3(tmp_path, capsys, monkeypatch):
     assert "not implemented yet" in capsys.readouterr().err
 
 
-def test_seed_groups_deal_round_robin():
-    assert seed_groups((0, 1, 2), 2) == [(0, 2), (1,)]
-    assert seed_groups((0, 1), 5) == [(0,), (1,)]
-    assert seed_groups((3,), 1) == [(3,)]
+def test_claimed_pairs_are_measured_by_one_process_only(tmp_path):
+    """The work queue of `--jobs`: a pair another process claimed is skipped (and left out of the
+    records); the claim is exclusive."""
+    queue = tmp_path / "claims"
+    queue.mkdir()
+    assert claim(queue, "k4", 1) and not claim(queue, "k4", 1)
+    measure, log = FakeMeasure(), []
+    records = run_cascade("smoke", CASCADE, rows=["df", "k4"], measure=measure, stages=(), claims=queue,
+                          results_root=tmp_path / "results", work_dir=tmp_path / "w", log=log.append)
+    assert measure.calls == ["df", "df", "k4"]
+    assert [(r["row"]["id"], r["seed"]) for r in records] == [("df", 0), ("df", 1), ("k4", 0)]
+    assert "row k4 seed 1: measured by another job" in "\n".join(log)
+    assert sorted(p.name for p in queue.iterdir()) == ["df@0", "df@1", "k4@0", "k4@1"]
 
 
 def test_cli_jobs_measure_seeds_in_parallel_processes_equal_to_one_process(tmp_path, monkeypatch):
-    """`--jobs 2`: the shared stages once, then one process per seed group; same files as one process."""
+    """`--jobs 2`: the shared stages once, then two processes sharing the pairs; same files as one process."""
     import sys
 
     (tmp_path / "fake_measure_par.py").write_text(

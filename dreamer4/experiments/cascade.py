@@ -288,6 +288,7 @@ def run_cascade(
     seeds: Iterable[int] | None = None,
     any_seeds: bool = False,
     prepare_only: bool = False,
+    claims: str | Path | None = None,
     log: Callable[[str], None] = _stderr,
 ) -> list[dict]:
     """Measure every (selected) row × seed of the spec at profile `cfg_profile` that has no current
@@ -300,7 +301,10 @@ def run_cascade(
     The shared stages run once, with the first row's config at the spec's *first* seed whichever seeds
     are being run, so every seed of every row uses the same tokenizer, BC policy and FVD reference.
     `prepare_only`: run the shared stages (if any pair needs measuring) and return nothing.
-    `any_seeds`: allow seeds outside the spec's (the FVD regression baseline's own seeds)."""
+    `any_seeds`: allow seeds outside the spec's (the FVD regression baseline's own seeds).
+    `claims`: a folder shared with other processes running the same pairs (`run_parallel`): a pair is
+    measured by whichever process claims it first (`claim`); the records of pairs measured elsewhere
+    are left out of the returned list."""
     spec = load_spec(spec_path)
     measure = DEFAULT_MEASURE if measure is None else measure
     stages = tuple(DEFAULT_STAGES if stages is None else stages)
@@ -357,6 +361,9 @@ def run_cascade(
 
     for k, (row, seed) in enumerate(todo):
         seeded = row.at_seed(seed)
+        if claims is not None and not claim(claims, row.id, seed):
+            log(f"[{label}] row {row.id} seed {seed}: measured by another job")
+            continue
         progress.start_row(seeded, f"{k + 1}/{len(todo)} seed {seed}")
         _seed(seeded.config.seed)
         t0 = time.perf_counter()
@@ -367,29 +374,42 @@ def run_cascade(
         atomic_write_json(seed_path(results_root, spec, cfg_profile, row.id, seed), record)
         records[row.id, seed] = record
         progress.end_row()
-    return [records[k] for k in order]
+    return [records[k] for k in order if k in records]
 
 
-def seed_groups(seeds: tuple[int, ...], jobs: int) -> list[tuple[int, ...]]:
-    """Seeds dealt round-robin to `jobs` processes (fewer when there are fewer seeds)."""
-    jobs = max(1, min(jobs, len(seeds)))
-    return [tuple(seeds[i::jobs]) for i in range(jobs)]
+def claim(folder: str | Path, row_id: str, seed: int) -> bool:
+    """Take the (row, seed) pair for this process: True for the one process whose exclusive create of
+    `<folder>/<row>@<seed>` succeeds, False for every other."""
+    import os
+
+    try:
+        os.close(os.open(Path(folder) / f"{row_id}@{seed}", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
 
 
 def run_parallel(argv: list[str], seeds: tuple[int, ...], jobs: int, log: Callable[[str], None] = _stderr) -> None:
-    """Measure seed groups in `jobs` processes at once (`dreamer4 cascade run --jobs N`): each runs
-    `python -m dreamer4 <argv> --seeds <its group>`; the caller has run the shared stages first, so
-    the processes only load them. One process per core at one thread each is what a 2-core machine
-    sustains (a third slows every one)."""
+    """Measure the pairs in `jobs` processes at once (`dreamer4 cascade run --jobs N`), as a work queue:
+    each runs `python -m dreamer4 <argv> --seeds <seeds> --claims <folder>` over every pair, in the
+    same order, and measures the next pair no other process has claimed — so the processes stay busy
+    until the last pair, whatever the number of seeds (a seed per process left one core idle for a
+    third of a 3-seed run). The caller has run the shared stages first, so the processes only load
+    them. One process per core at one thread each is what a 2-core machine sustains (a third slows
+    every one). A pair's result does not depend on which process measures it: the RNGs are seeded
+    per pair."""
+    import shutil
     import subprocess
+    import tempfile
 
-    groups = seed_groups(seeds, jobs)
-    procs = []
-    for group in groups:
-        cmd = [sys.executable, "-m", "dreamer4", *argv, "--seeds", *map(str, group)]
-        log(f"[cascade] job seeds {', '.join(map(str, group))}: {' '.join(cmd[2:])}")
-        procs.append(subprocess.Popen(cmd))
-    failed = [(g, p.wait()) for g, p in zip(groups, procs)]
-    bad = [f"seeds {list(g)} exited {rc}" for g, rc in failed if rc]
+    folder = tempfile.mkdtemp(prefix="dreamer4-claims-")
+    try:
+        cmd = [sys.executable, "-m", "dreamer4", *argv, "--seeds", *map(str, seeds), "--claims", folder]
+        log(f"[cascade] {jobs} jobs sharing the pairs: {' '.join(cmd[2:])}")
+        procs = [subprocess.Popen(cmd) for _ in range(max(1, jobs))]
+        codes = [p.wait() for p in procs]
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    bad = [f"job {i} exited {rc}" for i, rc in enumerate(codes) if rc]
     if bad:
         raise MeasureError("parallel cascade jobs failed: " + "; ".join(bad))
