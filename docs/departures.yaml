@@ -347,8 +347,9 @@ departures:
       dataset folder on unseen-by-evaluation world seeds and appends `agent.extra_items` of its windows to
       every Phase 2 batch; only the continuation loss sees them (not BC, reward or dynamics; tested). Still
       offline: no evaluation-world interaction. Termination counts with Clopper–Pearson intervals are
-      reported per source (docs/agent.md).
-    switch: [agent.extra_source, agent.extra_episodes, agent.extra_length, agent.extra_items]
+      reported per source (docs/agent.md). `agent.extra_end_frac` (default 0) draws a share of those windows
+      as episode endings, importance-weighted, so the head sees deaths often enough to learn them.
+    switch: [agent.extra_source, agent.extra_episodes, agent.extra_length, agent.extra_items, agent.extra_end_frac]
 
   - id: diamond_protocol
     what: The diamond evaluation plays fewer, shorter episodes, timed in env steps.

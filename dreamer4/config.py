@@ -75,6 +75,10 @@ class LoaderConfig:
     length_schedule: Literal["alternating", "long"] = "alternating"  # "long": only T2 (finetuning)
     single_image_frac: float = 0.3  # share of uniform items flagged as single images (no time)
     relevant_frac: float = 0.0  # share of items drawn to contain a task event
+    # Share of the uniform (non-single-image) items drawn as the last T frames of a random episode, where
+    # its end (a death, if it died) lies; `coverage` then gives each frame's inclusion rate under the
+    # mixture, so `agent.continuation_weight: step` stays unbiased. 0 = uniform windows only.
+    end_frac: float = 0.0
     tasks: list[str] | None = None  # events that define relevance / task ids; None = envs.tasks.AGENT_TASKS
     action_label_frac: float = 1.0  # share of train frames (first episodes in order) keeping action labels
     action_label_domains: list[Literal["overworld", "nether"]] | None = None  # None = every domain
@@ -316,6 +320,10 @@ class AgentConfig:
     extra_episodes: int = 64  # episodes of the extra source (collected when missing)
     extra_length: int = 1000  # their step limit (random play dies after ~170 steps in Crafter)
     extra_items: int = 2  # extra-source windows appended to each Phase 2 batch
+    # Share of those windows that end at an episode's last frame (`loader.end_frac` of the extra sampler):
+    # with uniform starts an episode's death is in ≈ 1 of its n − T + 1 windows, so a Phase 2 run of 800
+    # steps drew 10–50 terminal frames and the head underfit them (docs/agent.md, session 11).
+    extra_end_frac: float = 0.0
     bc_scale: float = 1.0
     reward_scale: float = 1.0
     dynamics_scale: float = 1.0  # video-prediction loss on the uniform half (world_model only)
@@ -351,6 +359,8 @@ class AgentConfig:
         for key in ("extra_episodes", "extra_items", "extra_length"):
             if getattr(self, key) < 1:
                 raise ConfigError(f"agent.{key}={getattr(self, key)} must be ≥ 1")
+        if not 0.0 <= self.extra_end_frac <= 1.0:
+            raise ConfigError(f"agent.extra_end_frac={self.extra_end_frac} must lie in [0, 1]")
         if self.extra_source != "none" and not self.continuation:
             raise ConfigError(f"agent.extra_source={self.extra_source!r} feeds only the continuation head; "
                               f"set agent.continuation=true or agent.extra_source=none")
@@ -484,7 +494,7 @@ def validate(cfg: Config) -> None:
     # tokenizer.patch vs the (padded) frame is checked by TokenizerConfig.__post_init__.
     if cfg.collect.length > cfg.env.length:
         raise ConfigError(f"collect.length={cfg.collect.length} exceeds env.length={cfg.env.length}")
-    for key in ("single_image_frac", "relevant_frac", "action_label_frac"):
+    for key in ("single_image_frac", "relevant_frac", "action_label_frac", "end_frac"):
         value = getattr(cfg.loader, key)
         if not 0.0 <= value <= 1.0:
             raise ConfigError(f"loader.{key}={value} must lie in [0, 1]")

@@ -21,6 +21,7 @@ from dreamer4.config import (
     Config,
     DiamondConfig,
     DynamicsConfig,
+    LoaderConfig,
     ObjectiveConfig,
     SamplingConfig,
     TrainConfig,
@@ -43,10 +44,11 @@ EXECUTION_ONLY = {TrainConfig: ("parallel",), Config: ("data_dir", "runs_dir"),
 # Fields added after results were stored, hashed only when set away from their default (which
 # reproduces the earlier behaviour exactly), so adding them left those results current.
 ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spatial_layout": "packed", "context_skip": False},
+               LoaderConfig: {"end_frac": 0.0},
                SamplingConfig: {"mean": False},
                AgentConfig: {"continuation": False, "extra_source": "none", "extra_episodes": 64, "extra_items": 2,
                              "extra_length": 1000,
-                             "continuation_scale": 1.0, "continuation_weight": "window"},
+                             "continuation_scale": 1.0, "continuation_weight": "window", "extra_end_frac": 0.0},
                DiamondConfig: {"world_model": "runs", "calibration_windows": 64}}
 # Agent-side fields that no world-model result reads (tokenizer and dynamics runs, cascade, actgen and
 # golden rows, evaluations), hashed there at a fixed value — the one every such result was stored with

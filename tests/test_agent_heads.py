@@ -461,3 +461,15 @@ def test_imagination_stops_returns_at_a_predicted_end():
         model.heads.continuation = None
     assert not torch.allclose(imagination_loss(model, prior, feats, actions, cfg.agent).metrics["return"],
                               reward[:, 1].mean())
+
+
+def test_extra_source_sampler_takes_the_agent_end_share_and_keeps_its_own_stream():
+    """`agent.extra_end_frac` reaches the extra source's loader (only it): its windows' share that ends an
+    episode; the main loader's sampling is untouched."""
+    from dreamer4.train.agent import extra_loader_config
+
+    cfg = smoke_cfg("agent.continuation=true", "agent.extra_source=random", "agent.extra_end_frac=0.5")
+    extra = extra_loader_config(cfg, cfg.loader)
+    assert extra.end_frac == 0.5 and cfg.loader.end_frac == 0.0
+    assert (extra.batch_size, extra.relevant_frac, extra.single_image_frac) == (cfg.agent.extra_items, 0.0, 0.0)
+    assert extra.seed == cfg.loader.seed + 1

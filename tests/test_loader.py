@@ -131,6 +131,55 @@ def test_coverage_counts_the_windows_that_hold_each_frame(ds):
     assert window_coverage(np.array([0, 3, 9]), np.full(3, 10), 4).tolist() == [1, 4, 1]
 
 
+def test_end_items_hold_episode_ends_and_coverage_keeps_the_weights_unbiased(ds):
+    """`end_frac`: that share of the non-single uniform items (those the continuation head reads) holds the
+    last T frames of an episode, and T / coverage (the head's `step` weight) stays an importance weight over
+    them: every train frame's expected total weight per item is the same, as under uniform windows — while
+    the last frames are drawn far more often."""
+    T, B, batches = 6, 16, 3000
+    frames = {}  # per end_frac: total weight and draws per train frame, which frames are last
+    for rho in (0.0, 0.5):
+        loader = SequenceLoader(ds, cfg(batch_size=B, seq_len=T, single_image_frac=0.25, end_frac=rho))
+        n_ep = loader.ep_frames
+        total = np.zeros(int(n_ep.sum()))
+        draws = np.zeros_like(total)
+        items = 0
+        for i in range(batches):
+            b = loader.batch(i)
+            keep = ~b["single_image"].numpy()
+            items += int(keep.sum())
+            g = (loader.ep_start[b["episode"].numpy()] + b["start"].numpy())[keep][:, None] + np.arange(T)
+            np.add.at(total, g, T / b["coverage"].double().numpy()[keep])
+            np.add.at(draws, g, 1.0)
+            if rho == 0.0:
+                assert b["coverage"].dtype == torch.int64  # the uniform path is the one as before
+            else:
+                uni = ~b["single_image"]
+                ends = (b["start"] + T == torch.as_tensor(n_ep)[b["episode"]]) & uni
+                assert ends.sum() >= 1  # stochastic_round(12 × 0.5) = 6 of the 12 non-single items
+        last = np.zeros_like(total, bool)
+        last[loader.ep_start[1:] - 1] = True  # every episode's final frame
+        frames[rho] = (total, draws, last)
+        # each frame's weight per item has expectation T / W for W uniform windows: equal for all frames
+        per_frame = total / items
+        expect = T / loader.windows(T).total
+        assert abs(per_frame.mean() / expect - 1) < 0.02
+        # relative spread across frames: Monte-Carlo noise only (grouped in 8 blocks to average it down)
+        blocks = np.array_split(per_frame, 8)
+        assert max(abs(b_.mean() / expect - 1) for b_ in blocks) < 0.1, rho
+    (_, d0, last), (_, d5, _) = frames[0.0], frames[0.5]
+    assert d5[last].sum() > 10 * d0[last].sum()  # ends reach the loss ≈ 15× as often here (short episodes)
+
+
+def test_end_fractions_out_of_range_are_one_line_errors():
+    from dreamer4.config_load import load_config
+
+    with pytest.raises(ConfigError, match=r"^loader.end_frac=1.5 must lie in \[0, 1\]$"):
+        load_config("smoke", overrides=["loader.end_frac=1.5"])
+    with pytest.raises(ConfigError, match=r"agent.extra_end_frac=-0.1 must lie in \[0, 1\]"):
+        load_config("smoke", overrides=["agent.extra_end_frac=-0.1"])
+
+
 def test_reset_frame_action_is_masked(ds):
     loader = SequenceLoader(ds, cfg(batch_size=64))
     seen = 0

@@ -36,6 +36,9 @@ Batch dict (torch tensors; `action` is a dict of them for a multi-component acti
 Choices (see docs/data.md):
 - Uniform items: windows of T frames uniform over all valid windows of all episodes (a window
   never crosses episodes; episodes shorter than T frames are skipped for that T).
+- End items (`end_frac`, the agent's extra source: `agent.extra_end_frac`): that share of the non-single
+  uniform items holds the last T frames of an episode drawn uniformly, so rare episode ends (deaths) reach
+  the continuation loss often; `coverage` is then the mixture's inclusion rate (importance weights).
 - Relevant items (`relevant_frac`): a task-event occurrence (frame n, task k) is drawn uniformly
   among the split's occurrences of the tasks' events, then the window start
   uniformly among windows that contain the transition that fired it (frames n-1 and n).
@@ -111,9 +114,10 @@ class _Windows:
         if counts.sum() == 0:
             raise DatasetError(f"no {loader.split!r} episode has T={T} frames (longest has "
                                f"{int(frames.max())}); lower the sequence length or collect longer episodes")
-        self.T, self._starts = T, starts
+        self.T, self._starts, self._frames = T, starts, frames
         self.cum = np.concatenate([[0], np.cumsum(counts)])  # (episodes + 1,)
         self.total = int(self.cum[-1])
+        self._long = np.flatnonzero(counts > 0)  # episodes with a window of T frames
         # Relevant windows: occurrences (frame n, task k) with a window holding frames n-1 and n.
         n, k = loader.occ_frame, loader.occ_task
         ep = loader.occ_episode
@@ -126,6 +130,11 @@ class _Windows:
         u = rng.integers(self.total, size=n)
         e = np.searchsorted(self.cum, u, side="right") - 1
         return self._starts[e] + (u - self.cum[e])
+
+    def ends(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Starts of windows holding the last T frames of episodes drawn uniformly (among those of ≥ T frames)."""
+        e = self._long[rng.integers(len(self._long), size=n)]
+        return self._starts[e] + self._frames[e] - self.T
 
     def relevant(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         j = rng.integers(len(self.rel_lo), size=n)
@@ -279,6 +288,9 @@ class SequenceLoader:
         n_single = stochastic_round(n_uni * c.single_image_frac, rng)
         rel_start, rel_task = w.relevant(rng, n_rel) if n_rel else (np.zeros(0, np.int64),) * 2
         uni_start = w.uniform(rng, n_uni)
+        if c.end_frac > 0:  # the first n_end uniform items (never single images) end their episode
+            n_end = stochastic_round((n_uni - n_single) * c.end_frac, rng)
+            uni_start[:n_end] = w.ends(rng, n_end)
         uni_task = rng.integers(len(self.tasks), size=n_uni) if self.tasks else np.zeros(n_uni, np.int64)
         start = np.concatenate([rel_start, uni_start]).astype(np.int64)
         relevant = np.arange(B) < n_rel
@@ -318,10 +330,20 @@ class SequenceLoader:
         return {k: to_torch(v, self.device) for k, v in out.items()}
 
     def coverage(self, start: np.ndarray, T: int) -> np.ndarray:
-        """(B, T) `window_coverage` of the frames of the windows that begin at the global frames `start`."""
+        """(B, T) `window_coverage` of the frames of the windows that begin at the global frames `start`:
+        a frame's inclusion rate in an item, in units of one of the W uniform windows. With `end_frac` = ρ
+        the rate is that of the mixture, (1 − ρ)·coverage + ρ·(W / E)·[frame among its episode's last T]
+        for E episodes of ≥ T frames — exact over the non-single uniform items, the ones the continuation
+        head reads — so T / coverage stays each frame's importance weight there."""
         episode = self.frame_episode[start]
+        n = self.ep_frames[episode][:, None]
         i = (start - self.ep_start[episode])[:, None] + np.arange(T)  # frame index within its episode
-        return window_coverage(i, self.ep_frames[episode][:, None], T)
+        cov = window_coverage(i, n, T)
+        rho = self.cfg.end_frac
+        if rho == 0:
+            return cov
+        w = self.windows(T)
+        return (1 - rho) * cov + rho * (w.total / len(w._long)) * (i >= n - T)
 
     def iterate(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
         """Batches `start, start+1, …` (resume a run at its step: `iterate(step)`)."""

@@ -147,11 +147,12 @@ class WithExtra:
 
 
 def extra_loader_config(cfg: Config, loader_cfg):
-    """The extra source's sampler: uniform windows (its deaths at their natural rate, so the head is
-    not taught an inflated one), `agent.extra_items` per batch, the main loader's length schedule (same
-    T at every index), its own stream."""
+    """The extra source's sampler: uniform windows, or with `agent.extra_end_frac` that share of them
+    ending at an episode's last frame (its deaths then come importance-weighted through `coverage`, so the
+    head is still not taught an inflated rate), `agent.extra_items` per batch, the main loader's length
+    schedule (same T at every index), its own stream."""
     return dataclasses.replace(loader_cfg, batch_size=cfg.agent.extra_items, relevant_frac=0.0, single_image_frac=0.0,
-                               seed=loader_cfg.seed + 1)
+                               end_frac=cfg.agent.extra_end_frac, seed=loader_cfg.seed + 1)
 
 
 def check_terminations(cfg: Config, data_dir: Path, extra_dir: Path | None) -> dict | None:
