@@ -118,6 +118,7 @@ class _Windows:
         self.cum = np.concatenate([[0], np.cumsum(counts)])  # (episodes + 1,)
         self.total = int(self.cum[-1])
         self._long = np.flatnonzero(counts > 0)  # episodes with a window of T frames
+        self.ends_per_window = self.total / len(self._long)  # W / E: an end item's rate, in uniform windows
         # Relevant windows: occurrences (frame n, task k) with a window holding frames n-1 and n.
         n, k = loader.occ_frame, loader.occ_task
         ep = loader.occ_episode
@@ -342,8 +343,7 @@ class SequenceLoader:
         rho = self.cfg.end_frac
         if rho == 0:
             return cov
-        w = self.windows(T)
-        return (1 - rho) * cov + rho * (w.total / len(w._long)) * (i >= n - T)
+        return (1 - rho) * cov + rho * self.windows(T).ends_per_window * (i >= n - T)
 
     def iterate(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
         """Batches `start, start+1, …` (resume a run at its step: `iterate(step)`)."""
