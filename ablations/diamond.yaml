@@ -12,18 +12,22 @@
 # v2 (issue 20): the paper's data mixture for the reward head, the continuation head, training seeds,
 #   calibration and Crafter-score reports, verdicts from intervals over seeds. The evaluation protocol
 #   (episodes, steps, prompt ladder, world seeds) is v1's.
-version: 2
+# v3 (sitting 12): the reward head on the uniform half (`agent.reward_items: uniform`; the paper's
+#   mixture is the A/B row) and half of the weaker-player windows at an episode's end
+#   (`agent.extra_end_frac: 0.5`), both from probes that moved the heads' calibration to within ×2.
+version: 3
 experiment: diamond
 description: >-
   Offline diamond challenge on Crafter: behavioural cloning from scratch and on the world model, with
   and without task input, and imagination training (Dreamer 4), from pixels on unseen worlds.
-# Every row. reward_items all: paper §4.1 "Data mixture" — the 50/50 mixture serves behaviour cloning,
-# reward modelling and RL; only BC (relevant half) and the dynamics loss (uniform half) are restricted.
+# Every row. reward_items uniform: the reward head on the uniform half of the paper's 50/50 mixture (a
+# departure, docs/departures.md `reward_uniform_items`: the relevant half, one task event per window,
+# taught the head ×8 the data's reward rate and imagination ×6); the mixture itself is the A/B row.
 # continuation: the continuation head for c_t of eq:val (a departure, docs/departures.md
 # `continuation_head`), with the weaker-player episodes that give it deaths to learn from (the
-# contractor's data has 16 deaths in 57 train episodes at small). reward_items is also the config's
-# default (since 2026-12-18), stated here so the rows do not move with it.
-base: {agent.reward_items: all, agent.continuation: true, agent.extra_source: random}
+# contractor's data has 16 deaths in 57 train episodes at small), half of their windows at an episode's
+# end. Both are also the config's defaults (since sitting 12), stated here so the rows do not move with them.
+base: {agent.reward_items: uniform, agent.continuation: true, agent.extra_source: random, agent.extra_end_frac: 0.5}
 # Per-profile additions to `base`. small: the profile's 16 episodes are its quick default; the committed
 # tables use 64. The world-model rows start from the shipped golden small model (checkpoints/small,
 # issue 20 "On the best world model"); every result records the model it used (`world_model`). One
@@ -50,16 +54,17 @@ rows:
     kind: contractor        # the scripted demonstrator that recorded the dataset (plans over world state)
   - id: bc_notask
     name: BC (notask)
-    kind: agent             # Phase 2 only; BC from scratch trains on the relevant sequences only, and
-                            # has no continuation head (it never imagines)
+    kind: agent             # Phase 2 only; BC from scratch trains on the relevant sequences only (so its
+                            # reward head sees them all), and has no continuation head (it never imagines)
     paper: BC (notask)
     overrides: {agent.world_model: false, agent.task_input: none, agent.relevant_frac: 1.0, agent.continuation: false,
-                agent.extra_source: none}
+                agent.extra_source: none, agent.reward_items: all}
   - id: bc
     name: BC
     kind: agent
     paper: BC
-    overrides: {agent.world_model: false, agent.relevant_frac: 1.0, agent.continuation: false, agent.extra_source: none}
+    overrides: {agent.world_model: false, agent.relevant_frac: 1.0, agent.continuation: false, agent.extra_source: none,
+                agent.reward_items: all}
   - id: wm_bc_notask
     name: WM+BC (notask)
     kind: agent             # the pretrained world model finetuned with BC + reward + dynamics losses
@@ -75,20 +80,20 @@ rows:
     paper: Dreamer 4
     from: wm_bc
   # A/B rows of our choices (not paper columns): c_t ≡ 1 in imagination (the Phase 2 run is wm_bc's,
-  # its continuation head unused), and the reward head on the relevant half only.
+  # its continuation head unused), and the reward head on the paper's whole mixture.
   - id: dreamer4_nocont
     name: Dreamer 4 (c_t = 1)
     kind: imagine
     from: wm_bc
     overrides: {agent.continuation: false, agent.extra_source: none}
-  - id: wm_bc_relevant
-    name: WM+BC (reward relevant)
+  - id: wm_bc_mixture
+    name: WM+BC (reward on mixture)
     kind: agent
-    overrides: {agent.reward_items: relevant}
-  - id: dreamer4_relevant
-    name: Dreamer 4 (reward relevant)
+    overrides: {agent.reward_items: all}
+  - id: dreamer4_mixture
+    name: Dreamer 4 (reward on mixture)
     kind: imagine
-    from: wm_bc_relevant
+    from: wm_bc_mixture
 # Claims of §4.1 checked on our numbers, decided by dreamer4/report/claims.py from per-seed values: the
 # ratio better / worse with its 95% interval over the training seeds (paired t on logs when the rows
 # correlate, else Welch); `expect` and `tolerance` are the rule, fixed before the run. Per-seed values:
@@ -143,11 +148,11 @@ claims:
     worse: dreamer4_nocont
     expect: increase
     tolerance: 0.0
-  - id: reward_all_success
-    name: "A/B: reward head on all items beats relevant-only (Dreamer 4 success)"
+  - id: reward_uniform_success
+    name: "A/B: reward head on the uniform half beats the paper's mixture (Dreamer 4 success)"
     kind: success
     better: dreamer4
-    worse: dreamer4_relevant
+    worse: dreamer4_mixture
     milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
     expect: increase
     tolerance: 0.0

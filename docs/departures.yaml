@@ -333,7 +333,7 @@ departures:
       A DreamerV3-style Bernoulli head on the agent tokens predicts "the episode continues at frame t"
       (distance 0), trained in Phase 2 on Crafter's deaths (done with discount 0); in imagination c_t is its
       probability until the first predicted end (P < ½), where c = 0 and the later states leave the
-      policy and value losses. Off (c_t ≡ 1) by default in the config; on in ablations/diamond.yaml v2,
+      policy and value losses. Off (c_t ≡ 1) by default in the config; on in ablations/diamond.yaml (v2 on),
       justified by eq:val itself (Crafter episodes do end, at death); the A/B row Dreamer 4 (c_t = 1) tests
       whether it helps. Calibration of its termination rate is reported with every run (docs/agent.md).
     switch: [agent.continuation, agent.continuation_scale]
@@ -347,9 +347,25 @@ departures:
       dataset folder on unseen-by-evaluation world seeds and appends `agent.extra_items` of its windows to
       every Phase 2 batch; only the continuation loss sees them (not BC, reward or dynamics; tested). Still
       offline: no evaluation-world interaction. Termination counts with Clopper–Pearson intervals are
-      reported per source (docs/agent.md). `agent.extra_end_frac` (default 0) draws a share of those windows
-      as episode endings, importance-weighted, so the head sees deaths often enough to learn them.
+      reported per source (docs/agent.md). `agent.extra_end_frac` (default 0.5 since sitting 12) draws that
+      share of those windows as episode endings, importance-weighted, so the head sees deaths often enough
+      to learn them (WM+BC seed 0: the extra source's teacher-forced termination rate ×0.078 → ×0.98).
     switch: [agent.extra_source, agent.extra_episodes, agent.extra_length, agent.extra_items, agent.extra_end_frac]
+
+  - id: reward_uniform_items
+    what: The reward head learns on the uniform half of the Phase 2 mixture only.
+    paper: >-
+      The 50% uniform / 50% task-relevant mixture serves behaviour cloning, reward modelling and RL; only
+      the BC loss is restricted to the relevant part and the dynamics loss to the uniform part (§4.1
+      "Data mixture").
+    ours: >-
+      `agent.reward_items: uniform` (default since sitting 12): a relevant window is drawn around one of its
+      task's events, so the mixture teaches the head about ×8 the data's reward rate at small; our small
+      heads learn that rate rather than where rewards happen. WM+BC seed 0 (docs/agent.md): imagined reward
+      ×6.0 of the data's with the mixture, ×0.37 on the uniform half; Dreamer 4's imagined reward in RL
+      0.19 → 0.006 per step (data 0.004). The paper's mixture (`all`) is the A/B row of
+      ablations/diamond.yaml; BC from scratch (relevant items only) keeps `all`.
+    switch: [agent.reward_items]
 
   - id: diamond_protocol
     what: The diamond evaluation plays fewer, shorter episodes, timed in env steps.

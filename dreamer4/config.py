@@ -305,9 +305,12 @@ class AgentConfig:
     bins: int = 255  # symexp twohot bins of the reward and value heads
     bin_range: float = 20.0  # bins span [−bin_range, bin_range] in symlog space
     relevant_frac: float = 0.5  # share of batch items drawn to contain a task event (paper: 50%)
-    # Items the reward loss covers: "all" (paper §4.1 "Data mixture": the 50/50 mixture serves reward
-    # modelling; only BC and the dynamics loss are restricted) or "relevant" (the A/B: relevant half only).
-    reward_items: Literal["relevant", "all"] = "all"
+    # Items the reward loss covers: "uniform" (the uniform half: its reward rate is the data's; a departure,
+    # docs/departures.md `reward_uniform_items`), "all" (paper §4.1 "Data mixture": the 50/50 mixture, whose
+    # relevant half holds one task event per window and so teaches the head ×8 the data's reward rate at
+    # small: imagined reward ×6 of the data's, ×0.5 with "uniform"; docs/agent.md, sitting 12) or
+    # "relevant" (the relevant half only). Needs uniform items (relevant_frac < 1) unless "relevant".
+    reward_items: Literal["uniform", "all", "relevant"] = "uniform"
     # Continuation head (a departure: the paper does not say how c_t of eq:val is obtained): a Bernoulli
     # "episode continues" head on the agent tokens, trained on the recorded terminations (death:
     # discount 0), giving c_t in the λ-returns and stopping returns after a predicted end. False: c_t ≡ 1.
@@ -322,8 +325,9 @@ class AgentConfig:
     extra_items: int = 2  # extra-source windows appended to each Phase 2 batch
     # Share of those windows that end at an episode's last frame (`loader.end_frac` of the extra sampler):
     # with uniform starts an episode's death is in ≈ 1 of its n − T + 1 windows, so a Phase 2 run of 800
-    # steps drew 10–50 terminal frames and the head underfit them (docs/agent.md, session 11).
-    extra_end_frac: float = 0.0
+    # steps drew 10–50 terminal frames and the head underfit them (docs/agent.md, session 11). At 0.5 the
+    # extra source's teacher-forced termination rate went from ×0.078 of the recorded one to ×0.98 (seed 0).
+    extra_end_frac: float = 0.5
     bc_scale: float = 1.0
     reward_scale: float = 1.0
     dynamics_scale: float = 1.0  # video-prediction loss on the uniform half (world_model only)
@@ -361,6 +365,9 @@ class AgentConfig:
                 raise ConfigError(f"agent.{key}={getattr(self, key)} must be ≥ 1")
         if not 0.0 <= self.extra_end_frac <= 1.0:
             raise ConfigError(f"agent.extra_end_frac={self.extra_end_frac} must lie in [0, 1]")
+        if self.reward_items == "uniform" and self.relevant_frac >= 1.0:
+            raise ConfigError(f"agent.reward_items='uniform' trains the reward head on the uniform items, but "
+                              f"agent.relevant_frac={self.relevant_frac} leaves none; set agent.reward_items=all")
         if self.extra_source != "none" and not self.continuation:
             raise ConfigError(f"agent.extra_source={self.extra_source!r} feeds only the continuation head; "
                               f"set agent.continuation=true or agent.extra_source=none")

@@ -54,9 +54,10 @@ ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spat
 # golden rows, evaluations), hashed there at a fixed value — the one every such result was stored with
 # — so that changing their default leaves those results current. Agent-side hashes
 # (`config_hash(cfg, agent=True)`: Phase 2 / Phase 3 runs and diamond rows) hash the real value.
-# reward_items: default "relevant" until 2026-12-18, now "all" (issue 20); continuation_weight: "window"
-# until 2026-12-24, now "step".
-WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant", "continuation_weight": "window"}}
+# reward_items: default "relevant" until 2026-12-18, "all" until 2026-12-24 (sitting 12), now "uniform"
+# (issue 20); continuation_weight: "window" until 2026-12-24, now "step"; extra_end_frac: 0 until sitting 12,
+# now 0.5.
+WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant", "continuation_weight": "window", "extra_end_frac": 0.0}}
 
 
 def _sections(d: dict, cls: type, target: type) -> list[dict]:

@@ -101,7 +101,7 @@ def test_heads_targets_are_action_and_reward_at_t_plus_n():
 def test_trained_mtp_heads_predict_step_t_plus_n():
     """Features that say only 'this is step t' (one-hot t): the distance-n output layer can only fit
     the action at t + n if the targets are aligned that way."""
-    cfg = smoke_cfg("agent.mtp=3", "agent.head_hidden=64")
+    cfg = smoke_cfg("agent.mtp=3", "agent.head_hidden=64", "agent.reward_items=all")  # one relevant item trains both
     torch.manual_seed(0)
     model = AgentModel.from_config(cfg)
     T, F = 9, model.heads.policy.trunk[0].weight.shape[0]
@@ -362,10 +362,10 @@ def _routing_batch(cfg, seed=0):
             "coverage": torch.randint(1, T + 1, (B, T), generator=g)}  # windows covering each frame (≤ T)
 
 
-@pytest.mark.parametrize("reward_items", ["all", "relevant"])
+@pytest.mark.parametrize("reward_items", ["all", "relevant", "uniform"])
 def test_mixture_routing_which_items_each_loss_sees(reward_items):
     """Paper §4.1 "Data mixture": BC on the relevant half, dynamics on the uniform half, reward on the
-    mixture (`all`; `relevant` the A/B); the extra source feeds only the continuation head. Checked
+    mixture (`all`; `relevant` and `uniform` the A/Bs); the extra source feeds only the continuation head. Checked
     twice: the item masks, and that changing an item's targets moves exactly the terms that see it."""
     from dreamer4.train.agent import loss_items
 
@@ -374,7 +374,8 @@ def test_mixture_routing_which_items_each_loss_sees(reward_items):
     items = {k: v.tolist() for k, v in loss_items(batch, cfg).items()}
     assert items["bc"] == [True, False, False, False, False]
     assert items["dynamics"] == [False, True, True, False, False]
-    assert items["reward"] == ([True, True, False, False, False] if reward_items == "all" else [True, False, False, False, False])
+    assert items["reward"] == {"all": [True, True, False, False, False], "relevant": [True, False, False, False, False],
+                               "uniform": [False, True, False, False, False]}[reward_items]
     assert items["continuation"] == [True, True, False, True, True]
 
     model = model_for(cfg)

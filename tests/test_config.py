@@ -99,27 +99,31 @@ def test_hash_is_stable_and_sensitive():
     assert config_hash(c) != config_hash(a)
 
 
-def test_world_model_hashes_are_blind_to_agent_fields_that_changed_default():
-    # reward_items became "all" (paper §4.1 "Data mixture"); tokenizer, dynamics and cascade results
-    # stored with "relevant" stay current, while agent runs and diamond rows still tell the two apart.
+@pytest.mark.parametrize("field, old, new", [("reward_items", "relevant", "uniform"),
+                                             ("continuation_weight", "window", "step"),
+                                             ("extra_end_frac", 0.0, 0.5)])
+def test_world_model_hashes_are_blind_to_agent_fields_that_changed_default(field, old, new):
+    # Agent fields whose default moved (issue 20): tokenizer, dynamics and cascade results stored at the
+    # old value stay current (a world-model hash equals the one at the old value), while agent runs and
+    # diamond rows still tell the two apart.
     cfg = load_config("smoke")
-    relevant = merge(cfg, {"agent": {"reward_items": "relevant"}})
-    assert cfg.agent.reward_items == "all"
-    assert config_hash(cfg) == config_hash(relevant)
-    assert config_hash(cfg, agent=True) != config_hash(relevant, agent=True)
-    assert config_hash(cfg) != config_hash(merge(cfg, {"agent": {"gamma": 0.9}}))  # only the pinned field
+    before = merge(cfg, {"agent": {field: old}})
+    assert getattr(cfg.agent, field) == new
+    assert config_hash(cfg) == config_hash(before)
+    assert config_hash(cfg, agent=True) != config_hash(before, agent=True)
+    assert config_hash(cfg) != config_hash(merge(cfg, {"agent": {"gamma": 0.9}}))  # only the pinned fields
 
 
-def test_world_model_hashes_are_blind_to_the_continuation_weight_default():
-    # continuation_weight became "step" (an ADDED_LATER field whose old value "window" was dropped from the
-    # hash): a world-model hash equals the one of a config at "window", the hash every stored result has.
+def test_results_stored_before_added_fields_hash_as_at_their_old_value():
     cfg = load_config("smoke")
-    window = merge(cfg, {"agent": {"continuation_weight": "window"}})
-    assert cfg.agent.continuation_weight == "step"
-    assert config_hash(cfg) == config_hash(window)
-    assert config_hash(cfg, agent=True) != config_hash(window, agent=True)
-    stored = canonical(to_dict(window))  # what a result stored before the field existed hashes as
-    assert "continuation_weight" not in stored["agent"]
+    stored = canonical(to_dict(merge(cfg, {"agent": {"continuation_weight": "window", "extra_end_frac": 0.0}})))
+    assert "continuation_weight" not in stored["agent"] and "extra_end_frac" not in stored["agent"]
+
+
+def test_a_uniform_reward_head_without_uniform_items_is_a_one_line_error():
+    load_config("smoke", overrides=["agent.relevant_frac=1.0", "agent.reward_items=all"])  # BC from scratch
+    with pytest.raises(ConfigError, match=r"agent.reward_items='uniform'.*agent.relevant_frac=1.0 leaves none"):
+        load_config("smoke", overrides=["agent.relevant_frac=1.0"])
 
 
 def test_an_agent_run_folder_refuses_another_reward_mixture(tmp_path):

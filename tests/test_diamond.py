@@ -58,12 +58,12 @@ def test_row_configs_compose_base_source_row_cli():
     # `profiles.small` (evaluation settings) reaches every row and the shared base; smoke has none
     small = [S.row_config(spec, r, "small") for r in (None, *spec.rows)]
     assert {c.diamond.episodes for c in small} == {64} and S.row_config(spec, None, "smoke").diamond.episodes == 2
-    # the paper's data mixture for the reward head and the continuation head come from the spec's base
+    # the reward head's items (uniform half) and the continuation head come from the spec's base
     c = S.row_config(spec, spec.row("wm_bc"), "small")
-    assert (c.agent.reward_items, c.agent.continuation, c.agent.extra_source) == ("all", True, "random")
-    assert S.row_config(spec, spec.row("wm_bc_relevant"), "small").agent.reward_items == "relevant"
+    assert (c.agent.reward_items, c.agent.continuation, c.agent.extra_source) == ("uniform", True, "random")
+    assert S.row_config(spec, spec.row("wm_bc_mixture"), "small").agent.reward_items == "all"
     nocont = S.row_config(spec, spec.row("dreamer4_nocont"), "small")
-    assert not nocont.agent.continuation and nocont.agent.reward_items == "all"
+    assert not nocont.agent.continuation and nocont.agent.reward_items == "uniform"
     # training budgets by phase reach the learned rows only, never the shared base (the world model's)
     steps = {r.id: S.row_config(spec, r, "small").train.steps for r in spec.rows}
     assert steps["wm_bc"] == steps["bc"] != steps["dreamer4"] and S.row_config(spec, None, "small").train.steps == 3000

@@ -255,15 +255,17 @@ def _mtp_action(space, action, distances, valid):
 def loss_items(batch: dict, cfg: Config, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
     """Which items (B,) each Phase 2 loss sees — paper §4.1 "Data mixture": BC only on the relevant
     half, the dynamics loss only on the uniform half, reward modelling on the mixture
-    (`agent.reward_items: all`; `relevant` is the A/B). The extra source (`batch["extra"]`) feeds the
+    (`agent.reward_items: all`); ours by default on the uniform half (`uniform`: the data's reward rate;
+    docs/departures.md `reward_uniform_items`), `relevant` an A/B. The extra source (`batch["extra"]`) feeds the
     continuation head only. Single images (no temporal context) train only the dynamics loss."""
     B = batch["relevant"].shape[0]
     relevant = batch["relevant"].to(device).bool()
     single = batch["single_image"].to(device).bool()
     extra = batch["extra"].to(device).bool() if "extra" in batch else torch.zeros(B, dtype=torch.bool, device=device)
     main = ~extra
+    reward = {"relevant": relevant, "all": ~single, "uniform": ~relevant & ~single}[cfg.agent.reward_items]
     return {"bc": relevant & main,
-            "reward": (relevant if cfg.agent.reward_items == "relevant" else ~single) & main,
+            "reward": reward & main,
             "dynamics": ~relevant & main,
             "continuation": ~single}
 
