@@ -367,6 +367,19 @@ departures:
       ablations/diamond.yaml; BC from scratch (relevant items only) keeps `all`.
     switch: [agent.reward_items]
 
+  - id: value_warmup
+    what: Before imagination training updates the policy, the value head alone is fit by TD on the BC prior's rollouts.
+    paper: >-
+      "We initialize a value head and a frozen copy of the policy head" and train both on imagined
+      trajectories from the first update (§3.3 "Reinforcement learning").
+    ours: >-
+      `imagine.value_warmup: 500` TD steps of the value head (its own Adam) on `imagine.value_warmup_rollouts: 4`
+      batches of rollouts imagined with the BC policy, before the first PMPO update. A value head at 0 needs
+      ~1/(1 − γλ) TD sweeps to reach returns that bootstrap from it (γ = 0.997); until then R^λ > v almost
+      everywhere, so PMPO's advantage signs are "positive" whatever the action: 92% positive in Dreamer 4
+      seed 0 at small without it, 60% with it (the warm-up itself: 100% → 39%; docs/agent.md, sitting 12).
+    switch: [imagine.value_warmup, imagine.value_warmup_rollouts]
+
   - id: diamond_protocol
     what: The diamond evaluation plays fewer, shorter episodes, timed in env steps.
     paper: >-

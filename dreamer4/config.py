@@ -384,11 +384,20 @@ class ImagineConfig:
     relevant_frac: float = 0.5  # share of contexts drawn around a task event (the agent mixture)
     policy_scale: float = 1.0
     value_scale: float = 1.0
+    # Value warm-up (a departure, docs/departures.md `value_warmup`): before the first update, this many
+    # TD steps of the value head alone on `value_warmup_rollouts` batches of the BC prior's imagined
+    # rollouts (`dreamer4.agent.imagination.fit_value`), so PMPO's first advantage signs compare actions
+    # rather than a value head still climbing from 0. 0 = off (the paper: "We initialize a value head").
+    # Dreamer 4 seed 0 at small: positive advantages 0.92 without, 0.60 with 500 steps (docs/agent.md).
+    value_warmup: int = 500
+    value_warmup_rollouts: int = 4
 
     def __post_init__(self):
-        for key in ("context", "horizon", "batch_size"):
+        for key in ("context", "horizon", "batch_size", "value_warmup_rollouts"):
             if getattr(self, key) < 1:
                 raise ConfigError(f"imagine.{key}={getattr(self, key)} must be ≥ 1")
+        if self.value_warmup < 0:
+            raise ConfigError(f"imagine.value_warmup={self.value_warmup} must be ≥ 0")
         if not 0.0 <= self.relevant_frac <= 1.0:
             raise ConfigError(f"imagine.relevant_frac={self.relevant_frac} must lie in [0, 1]")
 

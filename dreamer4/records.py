@@ -21,6 +21,7 @@ from dreamer4.config import (
     Config,
     DiamondConfig,
     DynamicsConfig,
+    ImagineConfig,
     LoaderConfig,
     ObjectiveConfig,
     SamplingConfig,
@@ -49,6 +50,7 @@ ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spat
                AgentConfig: {"continuation": False, "extra_source": "none", "extra_episodes": 64, "extra_items": 2,
                              "extra_length": 1000,
                              "continuation_scale": 1.0, "continuation_weight": "window", "extra_end_frac": 0.0},
+               ImagineConfig: {"value_warmup": 0, "value_warmup_rollouts": 4},
                DiamondConfig: {"world_model": "runs", "calibration_windows": 64}}
 # Agent-side fields that no world-model result reads (tokenizer and dynamics runs, cascade, actgen and
 # golden rows, evaluations), hashed there at a fixed value — the one every such result was stored with
@@ -56,8 +58,9 @@ ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spat
 # (`config_hash(cfg, agent=True)`: Phase 2 / Phase 3 runs and diamond rows) hash the real value.
 # reward_items: default "relevant" until 2026-12-18, "all" until 2026-12-24 (sitting 12), now "uniform"
 # (issue 20); continuation_weight: "window" until 2026-12-24, now "step"; extra_end_frac: 0 until sitting 12,
-# now 0.5.
-WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant", "continuation_weight": "window", "extra_end_frac": 0.0}}
+# now 0.5; imagine.value_warmup: 0 until sitting 12, now 500.
+WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant", "continuation_weight": "window", "extra_end_frac": 0.0},
+                     ImagineConfig: {"value_warmup": 0}}
 
 
 def _sections(d: dict, cls: type, target: type) -> list[dict]:

@@ -195,3 +195,23 @@ def test_step_weighting_makes_the_continuation_optimum_the_per_step_death_rate(w
     p_star = 1 / n if weighted else 1 / (T * (n - T + 1))
     loss = lambda p: float(L.continuation_nll(torch.full(frame.shape, math.log((1 - p) / p)), terminal, mask, weight))
     assert loss(p_star) < min(loss(p_star * 1.05), loss(p_star / 1.05))
+
+
+def test_value_warmup_fits_the_value_head_alone_until_advantages_centre():
+    """`imagine.value_warmup`: a value head at its zero init under a constant imagined reward gives
+    R^λ > v everywhere (all advantages positive); TD steps on the same rollouts bring the mean advantage
+    near 0, and nothing but the value head moves."""
+    from dreamer4.agent.heads import AgentModel
+    from dreamer4.agent.imagination import fit_value
+    from dreamer4.config_load import load_config
+
+    cfg = load_config("smoke", overrides=["agent.gamma=0.9"])
+    torch.manual_seed(0)
+    agent = AgentModel.from_config(cfg)
+    agent.heads.reward_now = lambda h: torch.full(h.shape[:2], 0.05)
+    features = torch.randn(8, 9, agent.heads.value.trunk[0].weight.shape[0])  # the trunk opens with a norm over F
+    frozen = {k: v.clone() for k, v in agent.state_dict().items() if not k.startswith("heads.value.")}
+    stats = fit_value(agent, features, cfg.agent, steps=300, lr=1e-2)
+    assert stats["pos_frac_before"] == 1.0 and stats["adv_mean_before"] > 0.04
+    assert abs(stats["adv_mean_after"]) < 0.1 * stats["adv_mean_before"]
+    assert all(torch.equal(v, agent.state_dict()[k]) for k, v in frozen.items())

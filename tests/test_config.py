@@ -99,16 +99,17 @@ def test_hash_is_stable_and_sensitive():
     assert config_hash(c) != config_hash(a)
 
 
-@pytest.mark.parametrize("field, old, new", [("reward_items", "relevant", "uniform"),
-                                             ("continuation_weight", "window", "step"),
-                                             ("extra_end_frac", 0.0, 0.5)])
-def test_world_model_hashes_are_blind_to_agent_fields_that_changed_default(field, old, new):
+@pytest.mark.parametrize("section, field, old, new", [("agent", "reward_items", "relevant", "uniform"),
+                                                      ("agent", "continuation_weight", "window", "step"),
+                                                      ("agent", "extra_end_frac", 0.0, 0.5),
+                                                      ("imagine", "value_warmup", 0, 500)])
+def test_world_model_hashes_are_blind_to_agent_fields_that_changed_default(section, field, old, new):
     # Agent fields whose default moved (issue 20): tokenizer, dynamics and cascade results stored at the
     # old value stay current (a world-model hash equals the one at the old value), while agent runs and
     # diamond rows still tell the two apart.
     cfg = load_config("smoke")
-    before = merge(cfg, {"agent": {field: old}})
-    assert getattr(cfg.agent, field) == new
+    before = merge(cfg, {section: {field: old}})
+    assert getattr(getattr(cfg, section), field) == new
     assert config_hash(cfg) == config_hash(before)
     assert config_hash(cfg, agent=True) != config_hash(before, agent=True)
     assert config_hash(cfg) != config_hash(merge(cfg, {"agent": {"gamma": 0.9}}))  # only the pinned fields
@@ -116,8 +117,10 @@ def test_world_model_hashes_are_blind_to_agent_fields_that_changed_default(field
 
 def test_results_stored_before_added_fields_hash_as_at_their_old_value():
     cfg = load_config("smoke")
-    stored = canonical(to_dict(merge(cfg, {"agent": {"continuation_weight": "window", "extra_end_frac": 0.0}})))
+    stored = canonical(to_dict(merge(cfg, {"agent": {"continuation_weight": "window", "extra_end_frac": 0.0},
+                                           "imagine": {"value_warmup": 0}})))
     assert "continuation_weight" not in stored["agent"] and "extra_end_frac" not in stored["agent"]
+    assert "value_warmup" not in stored["imagine"]
 
 
 def test_a_uniform_reward_head_without_uniform_items_is_a_one_line_error():

@@ -130,23 +130,67 @@ def rollout(agent: AgentModel, objective: ObjectiveConfig, sampling: SamplingCon
             "z": torch.cat(zs, dim=1).clone()}
 
 
+@torch.no_grad()
+def annotate(agent: AgentModel, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The frozen heads' reading of rollout features h (B, H + 1, F): rewards r_t (B, H + 1; r_0
+    unused), P(continues) (B, H + 1; ones without a continuation head), c_t until the first predicted
+    end, and which states s_0 … s_{H−1} act (B, H)."""
+    heads = agent.heads
+    B, H = h.shape[0], h.shape[1] - 1
+    reward = heads.reward_now(h)
+    p_cont = heads.continue_prob(h)
+    if heads.continuation is not None:
+        cont, acts = L.predicted_ends(p_cont)
+    else:
+        cont, acts = p_cont, torch.ones(B, H, dtype=torch.bool, device=h.device)
+    return reward, p_cont, cont, acts
+
+
+def fit_value(agent: AgentModel, features: Tensor, cfg: AgentConfig, steps: int, lr: float) -> dict[str, float]:
+    """Value warm-up (`imagine.value_warmup`, a departure): `steps` TD updates of the value head alone
+    on fixed rollouts (features (N, H + 1, F) of the BC prior's play), each against λ-returns from
+    its current estimate, with its own Adam (the run's optimizer is untouched). A value head that
+    starts at 0 needs ~1/(1 − γλ) TD sweeps to reach returns that bootstrap from it; until then
+    R^λ > v almost everywhere, and PMPO's advantage signs say "positive" regardless of the action.
+    Returns the mean advantage and positive share before and after."""
+    heads = agent.heads
+    h = features.detach()
+    reward, _, cont, acts = annotate(agent, h)
+    H = h.shape[1] - 1
+    params = [p for p in heads.value.parameters()]
+    opt = torch.optim.Adam(params, lr=lr)
+
+    def advantages() -> Tensor:
+        with torch.no_grad():
+            value = L.twohot_decode(heads.value_logits(h), heads.bins)
+            return (L.lambda_returns(reward, value, cont, cfg.gamma, cfg.lam) - value[:, :H])[acts]
+
+    before = advantages()
+    for _ in range(steps):
+        with torch.no_grad():
+            value = L.twohot_decode(heads.value_logits(h), heads.bins)
+            returns = L.lambda_returns(reward, value, cont, cfg.gamma, cfg.lam)
+        loss = L.value_loss(heads.value_logits(h[:, :H]), returns, heads.bins, mask=acts)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    after = advantages()
+    return {"adv_mean_before": float(before.mean()), "pos_frac_before": float((before >= 0).float().mean()),
+            "adv_mean_after": float(after.mean()), "pos_frac_after": float((after >= 0).float().mean()),
+            "steps": steps, "rollouts": int(h.shape[0])}
+
+
 def imagination_loss(agent: AgentModel, prior: PolicyHead, features: Tensor, actions, cfg: AgentConfig,
                      policy_scale: float = 1.0, value_scale: float = 1.0) -> LossOutput:
     """PMPO policy loss + twohot value loss on one batch of rollouts (features (B, H + 1, F)).
 
     Terms: `policy` (= pmpo_neg + pmpo_pos + prior_kl, in nats) and `value`, already scaled."""
     heads = agent.heads
-    B, H1 = features.shape[:2]
-    H = H1 - 1
+    H = features.shape[1] - 1
     h = features.detach()
     with torch.no_grad():
-        reward = heads.reward_now(h)  # (B, H + 1): r_t of entering s_t (r_0 unused)
+        reward, p_cont, cont, acts = annotate(agent, h)
         value = L.twohot_decode(heads.value_logits(h), heads.bins)  # (B, H + 1)
-        p_cont = heads.continue_prob(h)  # (B, H + 1); ones without a continuation head
-        if heads.continuation is not None:
-            cont, acts = L.predicted_ends(p_cont)
-        else:
-            cont, acts = p_cont, torch.ones(B, H, dtype=torch.bool, device=h.device)
         returns = L.lambda_returns(reward, value, cont, cfg.gamma, cfg.lam)  # (B, H)
         advantage = returns - value[:, :H]
         prior_logits = prior(h[:, :H], index=0)

@@ -52,7 +52,7 @@ import torch
 
 from dreamer4.agent import losses as L
 from dreamer4.agent.heads import AgentModel, load_agent, num_params
-from dreamer4.agent.imagination import imagination_loss, rollout
+from dreamer4.agent.imagination import fit_value, imagination_loss, rollout
 from dreamer4.agent.policy import observation_signal
 from dreamer4.config import Config
 from dreamer4.errors import ConfigError
@@ -562,6 +562,9 @@ def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent
                 **loss.metrics, "tokens": B * ic.horizon * model.dynamics.tokens_per_frame}
 
     run = RunDir(run_dir, agent=True)
+    warmup = None
+    if ic.value_warmup and not (Path(run_dir) / "checkpoints" / "last.pt").is_file():  # a resume has it
+        warmup = warm_up_value(model, cfg, contexts, device)
     summary = train_loop(cfg, run, model, step_fn, contexts,
                          lambda: evaluate_imagine(model, prior, holdout, cfg, device),
                          extra_modules={"prior": prior}, device=device, desc="imagine")
@@ -569,8 +572,31 @@ def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent
     record.update({"kind": "imagine", "init_from": str(agent_ckpt), "params": num_params(model),
                    "trained_params": sum(p.numel() for p in model.parameters() if p.requires_grad),
                    **(extra_record or {}), **_summary(run, summary)})
+    if warmup is not None:
+        record["value_warmup"] = warmup
     run.finish(record)
     return record
+
+
+def warm_up_value(model: AgentModel, cfg: Config, contexts, device: torch.device) -> dict:
+    """`imagine.value_warmup`: the first `value_warmup_rollouts` context batches, imagined with the BC
+    policy (Phase 3 has not updated it yet), fit the value head alone (`fit_value`). Those batches are
+    drawn from the stream ahead of the first update, so a run is the same sequence of batches every time."""
+    ic = cfg.imagine
+    model.dynamics.eval()
+    features = []
+    for _ in range(ic.value_warmup_rollouts):
+        batch = next(contexts)
+        out = rollout(model, cfg.objective, cfg.sampling, batch["z"].to(device).float(), batch["task"].to(device),
+                      ic.horizon, context_action=to_device(batch["action"], device),
+                      context_mask=batch["action_mask"].to(device))
+        features.append(out["features"].detach())
+    stats = fit_value(model, torch.cat(features), cfg.agent, ic.value_warmup, cfg.optim.lr)
+    if is_main():
+        print(f"imagine: value warm-up {ic.value_warmup} steps on {stats['rollouts']} rollouts: positive "
+              f"advantages {stats['pos_frac_before']:.2f} → {stats['pos_frac_after']:.2f}, mean "
+              f"{stats['adv_mean_before']:.4f} → {stats['adv_mean_after']:.4f}")
+    return stats
 
 
 def train_imagine(cfg: Config, run_dir: str | Path | None = None, agent_ckpt: str | Path | None = None,
