@@ -401,6 +401,19 @@ def test_mixture_routing_which_items_each_loss_sees(reward_items):
         assert moved == {k: items[k][i] for k in moved}, (i, moved)
 
 
+def test_holdout_reward_nll_scores_every_event_window_whatever_the_training_items():
+    """The holdout batch is all event windows; `reward_items: uniform` trains on none of them, but the holdout
+    reward NLL must still score them (it was 0 — no items — for such runs in sitting 12's Phase 2 records)."""
+    from dreamer4.train.agent import evaluate_agent
+
+    cfg = smoke_cfg("agent.reward_items=uniform")
+    b = _routing_batch(cfg)
+    holdout = dict(b, relevant=torch.ones(5, dtype=torch.bool), extra=torch.zeros(5, dtype=torch.bool),
+                   single_image=torch.zeros(5, dtype=torch.bool))
+    got = evaluate_agent(model_for(cfg), holdout, cfg, torch.device("cpu"))
+    assert got["holdout_reward_items"] == 5 and got["holdout_reward"] > 0
+
+
 def test_calibration_reports_the_raw_head_outputs():
     """Heads with known outputs (reward head at its zero init, a constant continuation probability):
     the report gives exactly those, teacher-forced and along imagined rollouts, against the recorded

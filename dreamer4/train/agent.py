@@ -364,7 +364,10 @@ def evaluate_agent(model: AgentModel, holdout: dict, cfg: Config, device: torch.
     d = torch.full((B, T), 1.0 / cfg.objective.k_max, device=device)
     _, h = model(z, tau, d, holdout["task"].to(device), to_device(holdout["action"], device),
                  holdout["action_mask"].to(device))
-    terms, metrics = agent_terms(model, h.float(), holdout, cfg)
+    # The reward NLL scores every holdout item, whichever items the head trains on: the holdout batch is
+    # all event windows, which `reward_items: uniform` would leave empty (an NLL of 0 that means nothing).
+    scored = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, reward_items="all"))
+    terms, metrics = agent_terms(model, h.float(), holdout, scored)
     result = {f"holdout_{k}": float(v) for k, v in {**terms, **metrics}.items()}
     if cfg.agent.world_model:
         batch = dict(holdout, relevant=torch.zeros(B, dtype=torch.bool))
