@@ -131,10 +131,12 @@ def main(argv=None) -> int:
         gain = s["model"] - s["copy"]
         per[label] = gain
         frames = np.concatenate([f for f, _ in eps])
-        still = float(np.mean([np.array_equal(a, b) for f, _ in eps for a, b in zip(f[:-1], f[1:])]))
+        # Crafter's frames always differ a little (per-frame night grain): "still" = a mean change ≤ 1 level
+        change = np.concatenate([np.abs(f[1:].astype(np.int16) - f[:-1]).mean(axis=(1, 2, 3)) for f, _ in eps])
+        still = float(np.mean(change <= 1.0))
         actions = np.concatenate([a[1:] for _, a in eps])
         result["sources"][label] = {"windows": len(win.ids), "frames": int(len(frames)),
-                                    "unchanged_frame_share": still,
+                                    "still_frame_share": still,
                                     "action_share": {"noop": float(np.mean(actions == 0)),
                                                      "move": float(np.mean((actions >= 1) & (actions <= 4))),
                                                      "other": float(np.mean(actions > 4))},
@@ -143,7 +145,7 @@ def main(argv=None) -> int:
                                     "gain_per_window": gain.tolist()}
         lo, hi = bootstrap(gain)
         print(f"{label:12s} windows {len(win.ids):3d}: model {s['model'].mean():.2f} dB, copy {s['copy'].mean():.2f}, "
-              f"gain {gain.mean():+.2f} [{lo:+.2f}, {hi:+.2f}]; unchanged frames {still:.0%}, "
+              f"gain {gain.mean():+.2f} [{lo:+.2f}, {hi:+.2f}]; still frames {still:.0%}, "
               f"noop {np.mean(actions == 0):.0%}")
     diff = per[args.row].mean() - per["contractor"].mean()
     result["gain_difference_db"] = float(diff)
