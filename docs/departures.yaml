@@ -349,7 +349,8 @@ departures:
       offline: no evaluation-world interaction. Termination counts with Clopper–Pearson intervals are
       reported per source (docs/agent.md). `agent.extra_end_frac` (default 0.5 since sitting 12) draws that
       share of those windows as episode endings, importance-weighted, so the head sees deaths often enough
-      to learn them (WM+BC seed 0: the extra source's teacher-forced termination rate ×0.078 → ×0.98).
+      to learn them (the extra source's teacher-forced termination rate, WM+BC seeds 0 / 1 / 2: ×0.078 /
+      ×0.0023 / ×0.012 before, ×0.98 / ×1.0 / ×0.98 with it).
     switch: [agent.extra_source, agent.extra_episodes, agent.extra_length, agent.extra_items, agent.extra_end_frac]
 
   - id: reward_uniform_items
@@ -364,7 +365,9 @@ departures:
       heads learn that rate rather than where rewards happen. WM+BC seed 0 (docs/agent.md): imagined reward
       ×6.0 of the data's with the mixture, ×0.37 on the uniform half; Dreamer 4's imagined reward in RL
       0.19 → 0.006 per step (data 0.004). The paper's mixture (`all`) is the A/B row of
-      ablations/diamond.yaml; BC from scratch (relevant items only) keeps `all`.
+      ablations/diamond.yaml; BC from scratch (relevant items only) keeps `all`. Spec v3, S = 3: Dreamer 4's
+      imagined reward ×0.50 / ×2.0 / ×0.75 of the data's (the mixture's row: 0.20–0.35 per step, ×50–90);
+      success uniform / mixture ×0.90 [0.73, 1.11] (inconclusive).
     switch: [agent.reward_items]
 
   - id: value_warmup
@@ -378,6 +381,7 @@ departures:
       ~1/(1 − γλ) TD sweeps to reach returns that bootstrap from it (γ = 0.997); until then R^λ > v almost
       everywhere, so PMPO's advantage signs are "positive" whatever the action: 92% positive in Dreamer 4
       seed 0 at small without it, 60% with it (the warm-up itself: 100% → 39%; docs/agent.md, sitting 12).
+      Spec v3, S = 3: 0.60 / 0.62 / 0.49.
     switch: [imagine.value_warmup, imagine.value_warmup_rollouts]
 
   - id: diamond_protocol
