@@ -28,7 +28,7 @@ from dreamer4.experiments.diamond_spec import load_spec, row_config, seeded, wit
 from dreamer4.experiments.windows import Windows, generate_pixels
 from dreamer4.io import atomic_write_json
 from dreamer4.metrics.image import psnr
-from dreamer4.records import run_record
+from dreamer4.records import code_version, run_record
 from dreamer4.train.encode import encode_frames
 from dreamer4.world_model import load_world_model
 
@@ -102,6 +102,7 @@ def main(argv=None) -> int:
     ap.add_argument("--windows", type=int, default=96)
     ap.add_argument("--out")
     args = ap.parse_args(argv)
+    code_version()  # the commit this process starts from (cached), as the CLI does
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     spec = load_spec()
