@@ -140,3 +140,12 @@ def test_context_must_fit_the_window(pipeline):
     cfg, root, dirs, proto = pipeline
     with pytest.raises(ValueError, match="context=4 must be ≤ dynamics.transformer.context − 1 = 3"):
         evaluate_dynamics(cfg, **dirs, out=root / "bad", **{**proto, "context": 4})
+
+
+def test_spread_starts_cover_every_valid_window_evenly():
+    from dreamer4.experiments.windows import spread_starts
+
+    # episodes of 5 and 7 frames, T = 3: 3 + 5 valid windows, in order
+    every = [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (1, 3), (1, 4)]
+    assert spread_starts([5, 7], 3, 100) == every  # fewer than asked: all of them
+    assert spread_starts([5, 7], 3, 3) == [every[0], every[4], every[7]]  # first, middle, last

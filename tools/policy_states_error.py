@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamer4.experiments.diamond import checkpoint_path, _learned_actor
+from dreamer4.experiments.diamond import checkpoint_path, learned_actor
 from dreamer4.experiments.diamond_play import ContractorActor, fresh_worlds, play_chunk
 from dreamer4.experiments.diamond_spec import load_spec, row_config, seeded, with_world_model
-from dreamer4.experiments.windows import Windows, generate_pixels
+from dreamer4.experiments.windows import Windows, generate_pixels, spread_starts
 from dreamer4.io import atomic_write_json
 from dreamer4.metrics.image import psnr
 from dreamer4.records import code_version, run_record
@@ -60,12 +60,9 @@ def windows(episodes, tok, context: int, horizon: int, n: int, label: str) -> Wi
     """`n` windows of context + horizon frames evenly spread over every valid window of the episodes."""
     T = context + horizon
     eps = [(i, img, act) for i, (img, act) in enumerate(episodes) if len(img) >= T]
-    cum = np.concatenate([[0], np.cumsum([len(img) - T + 1 for _, img, _ in eps])])
-    ranks = np.linspace(0, cum[-1] - 1, num=min(n, int(cum[-1]))).round().astype(np.int64)
-    which = np.searchsorted(cum, ranks, side="right") - 1
     z = {i: encode_frames(tok, img) for i, img, _ in eps}  # whole episodes, causally (as the latent cache)
     out = {"ids": [], "z": [], "image": [], "action": [], "mask": []}
-    for e, s in zip(which.tolist(), (ranks - cum[which]).tolist()):
+    for e, s in spread_starts([len(img) for _, img, _ in eps], T, n):
         i, img, act = eps[e]
         out["ids"].append(f"{label}:{i}@{s}")
         out["z"].append(z[i][s:s + T])
@@ -115,7 +112,7 @@ def main(argv=None) -> int:
         print(f"policy_states_error: no checkpoint for row {args.row!r} seed {args.seed} at {ckpt}; "
               f"run `dreamer4 diamond eval --rows {args.row}` first", file=sys.stderr)
         return 2
-    agent_actor, _ = _learned_actor(cfg, ckpt, root / "tokenizer", torch.device("cpu"))
+    agent_actor, _ = learned_actor(cfg, ckpt, root / "tokenizer", torch.device("cpu"))
     seeds = [cfg.diamond.seed + i for i in range(args.episodes)]
     worlds = fresh_worlds(cfg, seeds)
     C, H = cfg.imagine.context, cfg.imagine.horizon

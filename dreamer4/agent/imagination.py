@@ -157,24 +157,22 @@ def fit_value(agent: AgentModel, features: Tensor, cfg: AgentConfig, steps: int,
     h = features.detach()
     reward, _, cont, acts = annotate(agent, h)
     H = h.shape[1] - 1
-    params = [p for p in heads.value.parameters()]
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = torch.optim.Adam(heads.value.parameters(), lr=lr)
 
-    def advantages() -> Tensor:
-        with torch.no_grad():
-            value = L.twohot_decode(heads.value_logits(h), heads.bins)
-            return (L.lambda_returns(reward, value, cont, cfg.gamma, cfg.lam) - value[:, :H])[acts]
+    @torch.no_grad()
+    def td_targets() -> tuple[Tensor, Tensor]:
+        """(λ-returns, advantages) from the value head's current estimate, as `imagination_loss` has them."""
+        value = L.twohot_decode(heads.value_logits(h), heads.bins)
+        returns = L.lambda_returns(reward, value, cont, cfg.gamma, cfg.lam)
+        return returns, returns - value[:, :H]
 
-    before = advantages()
+    before = td_targets()[1][acts]
     for _ in range(steps):
-        with torch.no_grad():
-            value = L.twohot_decode(heads.value_logits(h), heads.bins)
-            returns = L.lambda_returns(reward, value, cont, cfg.gamma, cfg.lam)
-        loss = L.value_loss(heads.value_logits(h[:, :H]), returns, heads.bins, mask=acts)
+        loss = L.value_loss(heads.value_logits(h[:, :H]), td_targets()[0], heads.bins, mask=acts)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-    after = advantages()
+    after = td_targets()[1][acts]
     return {"adv_mean_before": float(before.mean()), "pos_frac_before": float((before >= 0).float().mean()),
             "adv_mean_after": float(after.mean()), "pos_frac_after": float((after >= 0).float().mean()),
             "steps": steps, "rollouts": int(h.shape[0])}

@@ -340,7 +340,8 @@ class Calibrator:
         return calibrate(agent, cfg, w, seed=cfg.diamond.seed, imagine=cfg.agent.world_model, extra=extra)
 
 
-def _learned_actor(cfg: Config, ckpt: Path, tok_dir: Path, device):
+def learned_actor(cfg: Config, ckpt: Path, tok_dir: Path, device):
+    """A learned row's agent acting from pixels (`PolicyActor`) and its `AgentModel`."""
     from dreamer4.agent.heads import load_agent
     from dreamer4.agent.policy import PixelPolicy
     from dreamer4.train.agent import load_tokenizer
@@ -438,7 +439,7 @@ def run(profile: str = "small", spec_path: str | Path = SPEC, overrides: Sequenc
                 continue
             calibration = None
             if r.kind in LEARNED:
-                actor, agent = _learned_actor(cfg, ckpt, tok_dir, device)
+                actor, agent = learned_actor(cfg, ckpt, tok_dir, device)
                 calibration = calibrator(agent, cfg)
             else:
                 actor = RandomActor() if r.kind == "random" else ContractorActor(cfg)

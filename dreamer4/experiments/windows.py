@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -35,6 +35,15 @@ class Windows:
     mask: np.ndarray  # (N, T) bool; False only at an episode's reset frame
 
 
+def spread_starts(lengths: Sequence[int], T: int, n: int) -> list[tuple[int, int]]:
+    """(episode index, start) of `n` windows of T frames evenly spread over every valid window of
+    episodes of these lengths (each ≥ T), in ascending order; all of them if fewer."""
+    cum = np.concatenate([[0], np.cumsum([length - T + 1 for length in lengths])])
+    ranks = np.linspace(0, cum[-1] - 1, num=min(n, int(cum[-1]))).round().astype(np.int64)
+    which = np.searchsorted(cum, ranks, side="right") - 1
+    return list(zip(which.tolist(), (ranks - cum[which]).tolist()))
+
+
 def holdout_windows(dataset, latents_dir: str | Path, domains: Iterable[str], n: int, context: int,
                     horizon: int, split: str = "holdout") -> Windows:
     """Per domain, `n` windows evenly spread over every valid window of its holdout episodes (all
@@ -50,11 +59,8 @@ def holdout_windows(dataset, latents_dir: str | Path, domains: Iterable[str], n:
             longest = max((e.frames for e in dataset.select(split, [domain])), default=0)
             raise ValueError(f"no {domain} {split} episode has {T} frames (context {context} + horizon {horizon}); "
                              f"the longest has {longest}: collect longer episodes or shorten the protocol")
-        cum = np.concatenate([[0], np.cumsum([e.frames - T + 1 for e in eps])])
-        ranks = np.linspace(0, cum[-1] - 1, num=min(n, int(cum[-1]))).round().astype(np.int64)
-        which = np.searchsorted(cum, ranks, side="right") - 1
         loaded = (-1, None, None)
-        for e_idx, s in zip(which.tolist(), (ranks - cum[which]).tolist()):
+        for e_idx, s in spread_starts([e.frames for e in eps], T, n):
             if loaded[0] != e_idx:  # ranks ascend, so each episode is read once
                 info = eps[e_idx]
                 loaded = (e_idx, dataset.read(info), np.load(latent_file(latents_dir, info.file)))

@@ -541,6 +541,14 @@ def evaluate_imagine(model: AgentModel, prior, holdout: dict, cfg: Config, devic
     return {f"holdout_{k}": float(v) for k, v in {**loss.terms, **loss.metrics}.items()}
 
 
+def imagine_batch(model: AgentModel, cfg: Config, batch: dict, device: torch.device) -> dict:
+    """One rollout per context of `batch` with the current policy (`rollout`, `imagine.horizon` frames)."""
+    model.dynamics.eval()
+    return rollout(model, cfg.objective, cfg.sampling, batch["z"].to(device).float(), batch["task"].to(device),
+                   cfg.imagine.horizon, context_action=to_device(batch["action"], device),
+                   context_mask=batch["action_mask"].to(device))
+
+
 def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent_ckpt: str | Path,
                 device: torch.device | None = None, extra_record: dict | None = None) -> dict:
     """Phase 3 on any resumable iterator of context batches (dicts with `z`, `action`,
@@ -554,10 +562,7 @@ def fit_imagine(cfg: Config, run_dir: str | Path, contexts, holdout: dict, agent
     ic = cfg.imagine
 
     def step_fn(batch: dict) -> dict:
-        model.dynamics.eval()
-        out = rollout(model, cfg.objective, cfg.sampling, batch["z"].to(device).float(), batch["task"].to(device),
-                      ic.horizon, context_action=to_device(batch["action"], device),
-                      context_mask=batch["action_mask"].to(device))
+        out = imagine_batch(model, cfg, batch, device)
         loss = imagination_loss(model, prior, out["features"], out["action"], cfg.agent, ic.policy_scale,
                                 ic.value_scale)
         B = batch["z"].shape[0]
@@ -586,14 +591,7 @@ def warm_up_value(model: AgentModel, cfg: Config, contexts, device: torch.device
     policy (Phase 3 has not updated it yet), fit the value head alone (`fit_value`). Those batches are
     drawn from the stream ahead of the first update, so a run is the same sequence of batches every time."""
     ic = cfg.imagine
-    model.dynamics.eval()
-    features = []
-    for _ in range(ic.value_warmup_rollouts):
-        batch = next(contexts)
-        out = rollout(model, cfg.objective, cfg.sampling, batch["z"].to(device).float(), batch["task"].to(device),
-                      ic.horizon, context_action=to_device(batch["action"], device),
-                      context_mask=batch["action_mask"].to(device))
-        features.append(out["features"].detach())
+    features = [imagine_batch(model, cfg, next(contexts), device)["features"] for _ in range(ic.value_warmup_rollouts)]
     stats = fit_value(model, torch.cat(features), cfg.agent, ic.value_warmup, cfg.optim.lr)
     if is_main():
         print(f"imagine: value warm-up {ic.value_warmup} steps on {stats['rollouts']} rollouts: positive "
