@@ -193,6 +193,36 @@ def test_crafter_score_by_hand():
     assert summ["crafter_score"] == pytest.approx(math.exp((math.log(76) + math.log(26)) / 22) - 1)
 
 
+def test_death_summary_by_hand():
+    def ep(cause, lost, needs=()):
+        return dict(_ep(1, None, length=50 if cause else 100), death_cause=cause, needs_at_death=list(needs),
+                    health_lost=dict(zip(("lava", "creatures", "needs"), lost)))
+
+    eps = [ep("creatures", (0, 9, 0)), ep("creatures", (0, 8, 1), ("drink",)), ep("lava", (4, 5, 0)),
+           ep(None, (0, 2, 0))]
+    d = D.summarize(eps, 0.005)["deaths"]
+    assert d["deaths"] == 3 and d["by_cause"] == {"lava": 1, "creatures": 2, "needs": 0}
+    assert tuple(d["share_ci95"]["creatures"]) == D.wilson(2, 3)
+    assert d["health_lost_per_episode"] == {"lava": 1.0, "creatures": 6.0, "needs": 0.25}
+    assert d["needs_at_death"] == {"food": 0, "drink": 1, "energy": 0}
+    assert D.summarize([_ep(1, None)], 0.005)["deaths"] is None  # a record from before causes were kept
+    # over seeds: pooled
+    agg = D.aggregate({0: _seed_record("r", 0, eps[:2]), 1: _seed_record("r", 1, eps[2:])}, 0.005)
+    assert agg["deaths"]["deaths"] == 3 and agg["deaths"]["episodes"] == 4
+
+
+def test_played_episodes_record_what_killed_them():
+    cfg = load_config("smoke", overrides=["diamond.steps=400"])
+    seeds = [1_000_000, 1_000_001]
+    eps = D.play_chunk(D.RandomActor(), D.fresh_worlds(cfg, seeds), seeds, 400)
+    for e in eps:
+        assert set(e["health_lost"]) == {"lava", "creatures", "needs"}
+        assert (e["death_cause"] is not None) == e["died"]
+        if e["died"]:
+            assert sum(e["health_lost"].values()) >= 9  # at least the starting health, net of regeneration
+    assert any(e["died"] for e in eps), "random play dies within 400 steps (≈ 170 on average)"
+
+
 def _seed_record(row, seed, episodes, kind="agent"):
     return {"row": row, "name": row, "kind": kind, "seed": seed, "protocol": {"episodes": len(episodes)},
             "episodes_detail": episodes, **D.summarize(episodes, 0.005)}
@@ -298,7 +328,7 @@ def test_smoke_pipeline_end_to_end(tmp_path):
     assert agent["terminations"]["extra"]["train"]["deaths"] >= 1 and agent["extra_source"].endswith("-extra-random")
     assert agent["config"]["seed"] == 1 and agent["config"]["loader"]["seed"] == 1
     for name in ("success.md", "success.csv", "success.tex", "timing.md", "crafter.md", "crafter.csv",
-                 "calibration.md", "summary.md", "claims.json", "diamond.md"):
+                 "calibration.md", "summary.md", "deaths.md", "claims.json", "diamond.md"):
         assert (out / name).is_file(), name
     header = (out / "success.csv").read_text().splitlines()[0].split(",")
     assert header[1:6] == [f"{r}_success" for r in rows]

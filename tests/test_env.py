@@ -15,11 +15,12 @@ import sys
 import crafter
 import numpy as np
 import pytest
-from crafter import engine
+from crafter import engine, objects
 
 from dreamer4.config import EnvConfig
 from dreamer4.envs.crafter import (
     ACHIEVEMENTS,
+    ACTION_NAMES,
     MATERIALS,
     NETHER_PALETTE,
     CrafterEnv,
@@ -321,3 +322,52 @@ def test_nether_palette_recolours_every_texture_distinctly():
 if __name__ == "__main__" and sys.argv[1:2] == ["--digest"]:
     seeds, steps = [int(s) for s in sys.argv[2].split(",")], int(sys.argv[3])
     print("\n".join(trajectory_digest(s, steps) for s in seeds))
+
+
+# --------------------------------------------------------------------------- health accounting
+
+
+def _noop(env):
+    return env.step(ACTION_NAMES.index("noop"))[3]["health_lost"]
+
+
+def test_health_lost_names_lava():
+    env, _ = fresh(0)
+    target = tuple(env.player.pos + (-1, 0))
+    env.world[target] = "lava"
+    info = env.step(ACTION_NAMES.index("move_left"))[3]
+    assert info["discount"] == 0
+    assert info["health_lost"] == {"lava": 9, "creatures": 0, "needs": 0}
+
+
+def test_health_lost_names_needs_only_when_the_counter_fires():
+    env, _ = fresh(0)
+    env.player.inventory["drink"] = 0
+    env.player._recover = -10
+    assert _noop(env) == {"lava": 0, "creatures": 0, "needs": 0}  # -11: not yet
+    env.player._recover = -15
+    assert _noop(env) == {"lava": 0, "creatures": 0, "needs": 1}
+    assert env.player.health == 8
+
+
+def test_health_lost_names_a_zombie_and_ignores_regeneration():
+    env, _ = fresh(0)
+    zombie = objects.Zombie(env.world, env.player.pos + (1, 0), env.player)
+    env.world.add(zombie)
+    env.player.health, env.player._recover = 5, 25  # regenerates +1 in the same step
+    lost = _noop(env)
+    assert env.player.health == 5 + 1 - 2, "the zombie struck (it starts without cooldown)"
+    assert lost == {"lava": 0, "creatures": 2, "needs": 0}
+    assert _noop(env)["creatures"] == 0  # cooldown 5
+
+
+def test_health_lost_sums_to_the_health_drop_over_random_play():
+    env, _ = fresh(1)
+    for t, a in enumerate(actions(1, 600)):
+        health = env.player.health
+        _, _, done, info = env.step(int(a))
+        lost = sum(info["health_lost"].values())
+        assert lost >= health - env.player.health, t
+        assert lost <= health, t
+        if done:
+            break

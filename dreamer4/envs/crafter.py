@@ -529,6 +529,7 @@ class CrafterEnv(crafter.Env):
         # of a numpy reduction per object: same values, ~15% of a step saved) and the events.
         player = self._player
         before = player.achievements.copy()
+        health, recover = player.health, player._recover
         self._step += 1
         self._update_time()
         player.action = constants.actions[action]
@@ -560,6 +561,7 @@ class CrafterEnv(crafter.Env):
             "reward": reward,
             "events": [k for k in ACHIEVEMENTS if player.achievements[k] > before[k]],
             "domain": self._domain,
+            "health_lost": health_lost(player, health, recover),
         }
         return obs, reward, done, info
 
@@ -584,6 +586,29 @@ class CrafterEnv(crafter.Env):
 
 
 # --------------------------------------------------------------------------- measurements
+
+HEALTH_SOURCES = ("lava", "creatures", "needs")
+NEEDS = ("food", "drink", "energy")
+
+
+def health_lost(player: objects.Player, health: int, recover: float) -> dict[str, int]:
+    """Health points lost in the step just taken, by source, from the player's state before it
+    (`health`, `recover`) and after: `lava` (stepping in sets health to 0), `needs` (food, drink or
+    energy at 0: Crafter's `_degen_or_regen_health` takes 1 point when its recover counter falls below
+    −15 and resets it), `creatures` (the rest: a zombie's 2, or 7 on a sleeper, or an arrow's 2)."""
+    now = player.health
+    if now == 0 and health > 0 and player.world[player.pos][0] == "lava":
+        return {"lava": health, "creatures": 0, "needs": 0}
+    inv = player.inventory
+    deprived = not (inv["food"] > 0 and inv["drink"] > 0 and (inv["energy"] > 0 or player.sleeping))
+    # While deprived the counter only falls, so back at 0 from below means it fired; not deprived,
+    # a reset from above means +1 (unless health was already at its maximum).
+    fired = player._recover == 0 and recover != 0
+    needs = int(deprived and fired and recover < 0)
+    regen = int(not deprived and fired and recover > 0 and health < constants.items["health"]["max"])
+    creatures = max(0, health + regen - needs - now)
+    return {"lava": 0, "creatures": creatures, "needs": min(needs, health)}
+
 
 
 def material_counts(seed: int, domain: str = "overworld", worldgen_shift: bool = True) -> dict:

@@ -1,7 +1,8 @@
 """Playing the diamond challenge's episodes (`dreamer4.experiments.diamond`): the actors (random, the
 scripted contractor, a learned agent from pixels) and lockstep episodes on deep copies of evaluation
 worlds made once per run, each step prompted by the paper's ladder (`envs.tasks.PromptLadder`).
-Per-episode records: length, death, first step of every milestone and achievement, the prompts."""
+Per-episode records: length, death and its cause, health lost by source, first step of every milestone
+and achievement, the prompts."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from dreamer4.config import Config
-from dreamer4.envs.crafter import ACTION_NAMES, CrafterEnv
+from dreamer4.envs.crafter import ACTION_NAMES, HEALTH_SOURCES, NEEDS, CrafterEnv
 from dreamer4.envs.tasks import MILESTONES, PROMPT_LADDER, PromptLadder, Rung, task_id
 
 
@@ -88,6 +89,9 @@ def play_chunk(actor: Actor, worlds: list[CrafterEnv], seeds: Sequence[int], ste
     first: list[dict[str, int]] = [{} for _ in range(n)]
     prompts: list[list] = [[] for _ in range(n)]
     length, died = np.zeros(n, int), np.zeros(n, bool)
+    lost = [dict.fromkeys(HEALTH_SOURCES, 0) for _ in range(n)]
+    cause: list[str | None] = [None] * n
+    needs_out: list[list[str]] = [[] for _ in range(n)]
     actor.reset(envs, list(seeds), chunk)
     for t in range(1, steps + 1):
         tasks = np.zeros(n, np.int64)
@@ -104,15 +108,22 @@ def play_chunk(actor: Actor, worlds: list[CrafterEnv], seeds: Sequence[int], ste
             length[i] = t
             for event in info["events"]:
                 first[i].setdefault(event, t)
+            for source, points in info["health_lost"].items():
+                lost[i][source] += points
             if done:
                 alive[i] = False
                 died[i] = info["discount"] == 0
+                if died[i]:  # the final blow's source (ties: the order of HEALTH_SOURCES)
+                    cause[i] = max(HEALTH_SOURCES, key=info["health_lost"].get)
+                    needs_out[i] = [k for k in NEEDS if info["inventory"][k] == 0]
         if not alive.any():
             break
     return [{"seed": int(s), "length": int(length[i]), "died": bool(died[i]),
              "milestones": {m.name: (first[i].get(m.achievement) if m.mapped else None) for m in MILESTONES},
              "achievements": dict(sorted(first[i].items())), "prompts": prompts[i],
-             "rung": ladders[i].index, "ladder_finished": ladders[i].finished} for i, s in enumerate(seeds)]
+             "rung": ladders[i].index, "ladder_finished": ladders[i].finished,
+             "health_lost": lost[i], "death_cause": cause[i], "needs_at_death": needs_out[i]}
+            for i, s in enumerate(seeds)]
 
 
 class Worlds:

@@ -15,7 +15,7 @@ Reads only result records and the spec (`dreamer4.experiments.diamond_spec`), ne
 - claims — per-seed values of each claim's kind (`diamond_spec.CLAIM_KINDS`) decided by the interval
   rules of `dreamer4.report.claims` (`ratio_interval`, `decide`): reproduced / contradicted /
   inconclusive, "not evaluated" when a row has no result.
-- `write_tables` — success.*, timing.*, crafter.*, calibration.md, summary.md, claims.json, diamond.md.
+- `write_tables` — success.*, timing.*, crafter.*, calibration.md, summary.md, deaths.md, claims.json, diamond.md.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Sequence
 
 from dreamer4.config import Config
-from dreamer4.envs.crafter import ACHIEVEMENTS
+from dreamer4.envs.crafter import ACHIEVEMENTS, HEALTH_SOURCES, NEEDS
 from dreamer4.envs.tasks import MILESTONES
 from dreamer4.experiments.diamond_spec import PAPER_NAMES, Spec
 from dreamer4.experiments.results import mean_interval
@@ -68,6 +68,21 @@ def achievement_rates(episodes: list[dict]) -> dict[str, float]:
     return {a: (100.0 * sum(a in e["achievements"] for e in episodes) / n if n else 0.0) for a in ACHIEVEMENTS}
 
 
+def death_summary(episodes: list[dict]) -> dict | None:
+    """What the episodes died of (the final blow's source, `envs.crafter.health_lost`) and the health
+    lost per episode by source; None for records made before episodes carried it."""
+    if not episodes or not all("death_cause" in e for e in episodes):
+        return None
+    n, died = len(episodes), [e for e in episodes if e["died"]]
+    by_cause = {k: sum(e["death_cause"] == k for e in died) for k in HEALTH_SOURCES}
+    return {"episodes": n, "deaths": len(died), "by_cause": by_cause,
+            "share_ci95": {k: list(wilson(c, len(died))) for k, c in by_cause.items()},
+            "ci_method": "Wilson over deaths (pooled episodes)",
+            "health_lost_per_episode": {k: statistics.fmean(e["health_lost"][k] for e in episodes)
+                                        for k in HEALTH_SOURCES},
+            "needs_at_death": {k: sum(k in e["needs_at_death"] for e in died) for k in NEEDS}}
+
+
 def summarize(episodes: list[dict], min_success: float) -> dict:
     """Per-milestone success rate (95% Wilson interval) and steps-to-milestone; episode lengths and
     deaths; achievement rates and the Crafter score."""
@@ -92,7 +107,8 @@ def summarize(episodes: list[dict], min_success: float) -> dict:
             "episode_length": {"mean": statistics.fmean(lengths), "min": min(lengths), "max": max(lengths)} if n else {},
             "death_rate": sum(e["died"] for e in episodes) / n if n else None,
             "final_rung": {"mean": statistics.fmean(e["rung"] for e in episodes) if n else None},
-            "achievements": rates, "crafter_score": crafter_score(list(rates.values())) if rates else None}
+            "achievements": rates, "crafter_score": crafter_score(list(rates.values())) if rates else None,
+            "deaths": death_summary(episodes)}
 
 
 # --------------------------------------------------------------------------- a row over its seeds
@@ -149,6 +165,7 @@ def aggregate(by_seed: dict[int, dict], min_success: float) -> dict:
         out["achievements"] = {a: scalar(lambda r, a=a: r["achievements"][a], 0.0, 100.0) for a in ACHIEVEMENTS}
     out["calibration"] = {str(s): r["calibration"] for s, r in zip(seeds, recs) if r.get("calibration")}
     out["training"] = {str(s): r["training"] for s, r in zip(seeds, recs) if r.get("training")}
+    out["deaths"] = death_summary(pooled)
     out["episodes"] = len(pooled)
     out["protocol"] = dict(first["protocol"], training_seeds=seeds)
     return out
@@ -355,6 +372,26 @@ def summary_lines(spec: Spec, results: dict[str, dict]) -> list[str]:
     return lines
 
 
+def death_lines(spec: Spec, results: dict[str, dict]) -> list[str]:
+    """deaths.md: per row, what its episodes died of (pooled over seeds) and the health lost by source."""
+    rows = [(r, results[r.id]["deaths"]) for r in spec.rows if (results.get(r.id) or {}).get("deaths")]
+    if not rows:
+        return []
+    lines = ["| row | episodes | deaths | " + " | ".join(f"killed by {k} [95% Wilson]" for k in HEALTH_SOURCES)
+             + " | health lost / episode (" + ", ".join(HEALTH_SOURCES) + ") | at 0 when killed ("
+             + ", ".join(NEEDS) + ") |", "|---|---|---|" + "---|" * len(HEALTH_SOURCES) + "---|---|"]
+    for r, d in rows:
+        shares = []
+        for k in HEALTH_SOURCES:
+            a, b = d["share_ci95"][k]
+            c = d["by_cause"][k]
+            shares.append(f"{c} ({100 * c / d['deaths']:.0f}% [{100 * a:.0f}, {100 * b:.0f}])" if d["deaths"] else DASH)
+        lost = ", ".join(f"{d['health_lost_per_episode'][k]:.1f}" for k in HEALTH_SOURCES)
+        needs = ", ".join(str(d["needs_at_death"][k]) for k in NEEDS)
+        lines.append(f"| {r.name} | {d['episodes']} | {d['deaths']} | " + " | ".join(shares) + f" | {lost} | {needs} |")
+    return lines
+
+
 # The issue's goals for the Dreamer 4 row at the small profile (issue 20), read off the result files.
 SURVIVAL_BEFORE = 180  # env steps: every learned agent's mean episode length under spec v1 (session 3)
 
@@ -472,7 +509,7 @@ def check_claim(claim: dict, seeds: dict[str, dict[int, dict]], min_success: flo
 
 def write_tables(spec: Spec, results: dict[str, dict], cfg: Config, out: Path,
                  seeds: dict[str, dict[int, dict]] | None = None) -> dict:
-    """success.*, timing.*, crafter.*, calibration.md, summary.md, claims.json and diamond.md.
+    """success.*, timing.*, crafter.*, calibration.md, summary.md, deaths.md, claims.json and diamond.md.
     `results`: {row id: aggregate or single evaluation}; `seeds`: {row id: {seed: evaluation}} for the
     claims (default: each result as one evaluation, which must then carry its `episodes_detail`)."""
     out = Path(out)
@@ -499,6 +536,13 @@ def write_tables(spec: Spec, results: dict[str, dict], cfg: Config, out: Path,
     summ = summary_lines(spec, results)
     paths["summary"] = atomic_write_text(out / "summary.md", "\n".join(
         [f"# Rows at a glance, profile {cfg.profile}", "", _seeds_note(results) + ".", "", *summ]) + "\n")
+    deaths = death_lines(spec, results)
+    if deaths:
+        paths["deaths"] = atomic_write_text(out / "deaths.md", "\n".join(
+            [f"# What the episodes died of, profile {cfg.profile}", "",
+             "The source of each death's final blow (`dreamer4.envs.crafter.health_lost`: lava, creatures — a "
+             "zombie's or an arrow's hit — or needs — food, drink or energy at 0), over every seed's episodes.",
+             "", *deaths]) + "\n")
     claims = [check_claim(c, seeds, cfg.diamond.min_success) for c in spec.claims]
     atomic_write_json(out / "claims.json", {"spec_version": spec.version, "profile": cfg.profile,
                                             "rules": "dreamer4.report.claims (ratio interval over seeds)",
@@ -518,6 +562,8 @@ def write_tables(spec: Spec, results: dict[str, dict], cfg: Config, out: Path,
     term = termination_lines(results)
     if term:
         md += ["## Deaths in the training data (what the continuation head learns from)", "", *term, ""]
+    if deaths:
+        md += ["## What the episodes died of", "", *deaths, ""]
     md += [(out / "success.md").read_text(), (out / "timing.md").read_text(), (out / "crafter.md").read_text(),
            "## Calibration", "", *cal, ""]
     paths["diamond"] = atomic_write_text(out / "diamond.md", "\n".join(md))
