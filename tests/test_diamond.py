@@ -205,6 +205,7 @@ def test_death_summary_by_hand():
     assert tuple(d["share_ci95"]["creatures"]) == D.wilson(2, 3)
     assert d["health_lost_per_episode"] == {"lava": 1.0, "creatures": 6.0, "needs": 0.25}
     assert d["needs_at_death"] == {"food": 0, "drink": 1, "energy": 0}
+    assert d["at_night"] == 0  # no daylight recorded
     assert D.summarize([_ep(1, None)], 0.005)["deaths"] is None  # a record from before causes were kept
     # over seeds: pooled
     agg = D.aggregate({0: _seed_record("r", 0, eps[:2]), 1: _seed_record("r", 1, eps[2:])}, 0.005)
@@ -217,7 +218,7 @@ def test_played_episodes_record_what_killed_them():
     eps = D.play_chunk(D.RandomActor(), D.fresh_worlds(cfg, seeds), seeds, 400)
     for e in eps:
         assert set(e["health_lost"]) == {"lava", "creatures", "needs"}
-        assert (e["death_cause"] is not None) == e["died"]
+        assert (e["death_cause"] is not None) == e["died"] == (e["daylight_at_death"] is not None)
         if e["died"]:
             assert sum(e["health_lost"].values()) >= 9  # at least the starting health, net of regeneration
     assert any(e["died"] for e in eps), "random play dies within 400 steps (≈ 170 on average)"

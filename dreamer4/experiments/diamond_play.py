@@ -92,6 +92,7 @@ def play_chunk(actor: Actor, worlds: list[CrafterEnv], seeds: Sequence[int], ste
     lost = [dict.fromkeys(HEALTH_SOURCES, 0) for _ in range(n)]
     cause: list[str | None] = [None] * n
     needs_out: list[list[str]] = [[] for _ in range(n)]
+    light: list[float | None] = [None] * n
     actor.reset(envs, list(seeds), chunk)
     for t in range(1, steps + 1):
         tasks = np.zeros(n, np.int64)
@@ -116,13 +117,15 @@ def play_chunk(actor: Actor, worlds: list[CrafterEnv], seeds: Sequence[int], ste
                 if died[i]:  # the final blow's source (ties: the order of HEALTH_SOURCES)
                     cause[i] = max(HEALTH_SOURCES, key=info["health_lost"].get)
                     needs_out[i] = [k for k in NEEDS if info["inventory"][k] == 0]
+                    light[i] = float(envs[i].world.daylight)
         if not alive.any():
             break
     return [{"seed": int(s), "length": int(length[i]), "died": bool(died[i]),
              "milestones": {m.name: (first[i].get(m.achievement) if m.mapped else None) for m in MILESTONES},
              "achievements": dict(sorted(first[i].items())), "prompts": prompts[i],
              "rung": ladders[i].index, "ladder_finished": ladders[i].finished,
-             "health_lost": lost[i], "death_cause": cause[i], "needs_at_death": needs_out[i]}
+             "health_lost": lost[i], "death_cause": cause[i], "needs_at_death": needs_out[i],
+             "daylight_at_death": light[i]}
             for i, s in enumerate(seeds)]
 
 

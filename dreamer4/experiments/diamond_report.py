@@ -68,6 +68,9 @@ def achievement_rates(episodes: list[dict]) -> dict[str, float]:
     return {a: (100.0 * sum(a in e["achievements"] for e in episodes) / n if n else 0.0) for a in ACHIEVEMENTS}
 
 
+NIGHT = 0.5  # daylight below which a death counts as at night (the contractor's night routine starts there)
+
+
 def death_summary(episodes: list[dict]) -> dict | None:
     """What the episodes died of (the final blow's source, `envs.crafter.health_lost`) and the health
     lost per episode by source; None for records made before episodes carried it."""
@@ -80,7 +83,8 @@ def death_summary(episodes: list[dict]) -> dict | None:
             "ci_method": "Wilson over deaths (pooled episodes)",
             "health_lost_per_episode": {k: statistics.fmean(e["health_lost"][k] for e in episodes)
                                         for k in HEALTH_SOURCES},
-            "needs_at_death": {k: sum(k in e["needs_at_death"] for e in died) for k in NEEDS}}
+            "needs_at_death": {k: sum(k in e["needs_at_death"] for e in died) for k in NEEDS},
+            "at_night": sum(e.get("daylight_at_death") is not None and e["daylight_at_death"] < NIGHT for e in died)}
 
 
 def summarize(episodes: list[dict], min_success: float) -> dict:
@@ -379,7 +383,8 @@ def death_lines(spec: Spec, results: dict[str, dict]) -> list[str]:
         return []
     lines = ["| row | episodes | deaths | " + " | ".join(f"killed by {k} [95% Wilson]" for k in HEALTH_SOURCES)
              + " | health lost / episode (" + ", ".join(HEALTH_SOURCES) + ") | at 0 when killed ("
-             + ", ".join(NEEDS) + ") |", "|---|---|---|" + "---|" * len(HEALTH_SOURCES) + "---|---|"]
+             + ", ".join(NEEDS) + f") | at night (daylight < {NIGHT}) |",
+             "|---|---|---|" + "---|" * len(HEALTH_SOURCES) + "---|---|---|"]
     for r, d in rows:
         shares = []
         for k in HEALTH_SOURCES:
@@ -388,7 +393,8 @@ def death_lines(spec: Spec, results: dict[str, dict]) -> list[str]:
             shares.append(f"{c} ({100 * c / d['deaths']:.0f}% [{100 * a:.0f}, {100 * b:.0f}])" if d["deaths"] else DASH)
         lost = ", ".join(f"{d['health_lost_per_episode'][k]:.1f}" for k in HEALTH_SOURCES)
         needs = ", ".join(str(d["needs_at_death"][k]) for k in NEEDS)
-        lines.append(f"| {r.name} | {d['episodes']} | {d['deaths']} | " + " | ".join(shares) + f" | {lost} | {needs} |")
+        lines.append(f"| {r.name} | {d['episodes']} | {d['deaths']} | " + " | ".join(shares)
+                     + f" | {lost} | {needs} | {d['at_night']} |")
     return lines
 
 
