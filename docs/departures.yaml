@@ -384,6 +384,19 @@ departures:
       Spec v3, S = 3: 0.60 / 0.62 / 0.49.
     switch: [imagine.value_warmup, imagine.value_warmup_rollouts]
 
+  - id: health_reward
+    what: Optionally, the reward head also learns Crafter's health term (reward per health point gained or lost).
+    paper: >-
+      The reward is the sparse task reward: 1 when the prompted task's event fires (§4.1 "Offline diamond
+      challenge"); nothing rewards staying alive.
+    ours: >-
+      `agent.health_reward` (0 by default: the paper's reward) adds that many reward units per health point
+      gained or lost on entering a frame (the recorded `health` inventory), so imagined returns see damage
+      before a death; Crafter's own reward uses 0.1. The learned agents die of creatures' hits (zombies at
+      nightfall: results/diamond/small/deaths.md), which the task reward never sees and the continuation
+      head only sees at the last hit. Probe results: docs/agent.md.
+    switch: [agent.health_reward]
+
   - id: diamond_protocol
     what: The diamond evaluation plays fewer, shorter episodes, timed in env steps.
     paper: >-

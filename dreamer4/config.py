@@ -311,6 +311,10 @@ class AgentConfig:
     # small: imagined reward ×6 of the data's, ×0.5 with "uniform"; docs/agent.md, sitting 12) or
     # "relevant" (the relevant half only). Needs uniform items (relevant_frac < 1) unless "relevant".
     reward_items: Literal["uniform", "all", "relevant"] = "uniform"
+    # Reward per health point gained or lost (the loader's `health_change`) added to the task reward the
+    # reward head learns, and so to imagination's rewards: Crafter's own reward uses 0.1. 0: the paper's
+    # sparse task reward only. A departure where non-zero (docs/departures.md `health_reward`).
+    health_reward: float = 0.0
     # Continuation head (a departure: the paper does not say how c_t of eq:val is obtained): a Bernoulli
     # "episode continues" head on the agent tokens, trained on the recorded terminations (death:
     # discount 0), giving c_t in the λ-returns and stopping returns after a predicted end. False: c_t ≡ 1.
@@ -357,7 +361,7 @@ class AgentConfig:
                 raise ConfigError(f"agent.{key}={getattr(self, key)} must lie in [0, 1]")
         if not 0.0 < self.gamma <= 1.0:
             raise ConfigError(f"agent.gamma={self.gamma} must lie in (0, 1]")
-        for key in ("bc_scale", "reward_scale", "dynamics_scale", "continuation_scale", "pmpo_beta"):
+        for key in ("bc_scale", "reward_scale", "dynamics_scale", "continuation_scale", "pmpo_beta", "health_reward"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"agent.{key}={getattr(self, key)} must be ≥ 0")
         for key in ("extra_episodes", "extra_items", "extra_length"):

@@ -49,7 +49,8 @@ ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spat
                SamplingConfig: {"mean": False},
                AgentConfig: {"continuation": False, "extra_source": "none", "extra_episodes": 64, "extra_items": 2,
                              "extra_length": 1000,
-                             "continuation_scale": 1.0, "continuation_weight": "window", "extra_end_frac": 0.0},
+                             "continuation_scale": 1.0, "continuation_weight": "window", "extra_end_frac": 0.0,
+                             "health_reward": 0.0},
                ImagineConfig: {"value_warmup": 0, "value_warmup_rollouts": 4},
                DiamondConfig: {"world_model": "runs", "calibration_windows": 64}}
 # Agent-side fields that no world-model result reads (tokenizer and dynamics runs, cascade, actgen and

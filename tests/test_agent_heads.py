@@ -131,6 +131,18 @@ def test_trained_mtp_heads_predict_step_t_plus_n():
                 assert abs(float(rew[t, l]) - float(reward[0, t + n])) < 0.15
 
 
+def test_reward_target_adds_the_health_term_only_when_set():
+    from dreamer4.errors import ConfigError
+    from dreamer4.train.agent import reward_target
+
+    batch = {"task_reward": torch.tensor([[0.0, 1.0, 0.0]]), "health_change": torch.tensor([[0.0, -2.0, 1.0]])}
+    assert reward_target(batch, smoke_cfg()).tolist() == [[0.0, 1.0, 0.0]]  # the paper's sparse task reward
+    assert reward_target(batch, smoke_cfg("agent.health_reward=0.1"))[0].tolist() == pytest.approx([0.0, 0.8, 0.1])
+    assert reward_target({"task_reward": batch["task_reward"]}, smoke_cfg()).shape == (1, 3)  # no health needed
+    with pytest.raises(ConfigError, match="agent.health_reward=-0.1 must be ≥ 0"):
+        smoke_cfg("agent.health_reward=-0.1")
+
+
 def test_phase2_masks_bc_on_relevant_dynamics_on_uniform():
     cfg = smoke_cfg()
     model = model_for(cfg)

@@ -89,7 +89,7 @@ def test_keys_shapes_dtypes(ds):
         "task": ((B,), torch.int64),
         "task_reward": ((B, T), torch.float32), "relevant": ((B,), torch.bool),
         "single_image": ((B,), torch.bool), "episode": ((B,), torch.int64), "start": ((B,), torch.int64),
-        "coverage": ((B, T), torch.int64),
+        "coverage": ((B, T), torch.int64), "health_change": ((B, T), torch.float32),
     }
     assert set(b) == set(expect) and loader.action_space.name == "crafter"  # one integer action
     for k, (shape, dtype) in expect.items():
@@ -396,3 +396,17 @@ def test_default_tasks_are_the_agent_tasks(tmp_path):
     assert loader.tasks == AGENT_TASKS != names
     b = loader.batch(0)
     assert (b["task"] == AGENT_TASKS.index("place_table")).all() and (b["task_reward"].sum(1) == 1).all()
+
+
+def test_health_change_from_the_recorded_health(tmp_path):
+    """Δ health on entering frame t, from the episodes' `health` inventory column; 0 on the first row,
+    and everywhere for episodes without one (the module fixture's)."""
+    ep = fake_episode(0, 9, "overworld")
+    health = np.array([9, 9, 7, 7, 7, 8, 8, 6, 0, 0], np.int32)
+    ep = dataclasses.replace(ep, inventory=np.stack([np.arange(10), health], 1).astype(np.int32),
+                             inventory_names=("wood", "health"))
+    root = write_dataset(tmp_path / "ds", [ep], ["train"], identity={"synthetic": True})
+    loader = SequenceLoader(root, cfg(batch_size=1, seq_len=10, long_seq_len=10))
+    assert loader.health_change.tolist() == [0, 0, -2, 0, 0, 1, 0, -2, -6, 0]
+    assert SequenceLoader(write_dataset(tmp_path / "ds0", [fake_episode(1, 9, "overworld")], ["train"],
+                                        identity={"synthetic": True}), cfg()).health_change.tolist() == [0.0] * 10

@@ -70,6 +70,7 @@ def tiled_windows(loader, T: int, seed: int = 0, limit: int | None = None) -> di
     return {"z": torch.from_numpy(np.ascontiguousarray(loader.image[idx])).float(),
             "action": to_torch(loader.action_value(idx, mask)), "action_mask": torch.from_numpy(mask),
             "task": torch.from_numpy(task.astype(np.int64)), "task_reward": torch.from_numpy(reward.astype(np.float32)),
+            "health_change": torch.from_numpy(loader.health_change[idx].copy()),
             "terminal": torch.from_numpy(loader.terminal[idx].copy())}
 
 
@@ -161,6 +162,12 @@ def calibrate(agent: AgentModel, cfg, batch: dict, seed: int = 0, imagine: bool 
     if imagine:
         r, e = imagined(agent, cfg, batch, seed)
         out["imagined"] = _reading(r, e, batch["task_reward"][:, Tc:], batch["terminal"][:, Tc:])
+    if cfg.agent.health_reward:  # the head learns task + health reward: its mean per step, recorded
+        w = cfg.agent.health_reward
+        target = batch["task_reward"] + w * batch["health_change"]
+        out["health_reward"] = {"weight": w, "recorded_per_step": float(target.mean()),
+                                "recorded_per_step_after_context": float(target[:, Tc:].mean()),
+                                "note": "the readings' `predicted` include the health term; their counts do not"}
     if extra is not None:
         r, e = teacher_forced(agent, cfg, extra, seed)
         out["extra_teacher_forced"] = _reading(r, e, extra["task_reward"], extra["terminal"])

@@ -27,6 +27,8 @@ Batch dict (torch tensors; `action` is a dict of them for a multi-component acti
                                    "Tasks" below): relevant items → the task whose event the window
                                    contains; uniform items → a random task
     task_reward   (B, T) float32   1 where the item's task event fires (paper: sparse task reward)
+    health_change (B, T) float32   health points gained (+) or lost (−) on entering frame t (0 on an
+                                   episode's first row, and where the episodes record no health)
     relevant      (B,) bool        item drawn to contain a task event (BC / reward half)
     single_image  (B,) bool        treat the item's T frames as T separate images (the model masks
                                    attention across time); only uniform items are flagged
@@ -202,6 +204,7 @@ class SequenceLoader:
         self.reward = np.empty(n, np.float32)
         self.done = np.empty(n, bool)
         self.terminal = np.empty(n, bool)
+        self.health_change = np.zeros(n, np.float32)
         self.events = np.empty((n, len(self.event_names)), bool)
         if multi:
             keys = next(c for c in self.action_space.components if c.name == "keys")
@@ -222,6 +225,9 @@ class SequenceLoader:
             self.image[sl], self.action[sl], self.reward[sl] = ep.image, ep.action, ep.reward
             self.done[sl], self.events[sl] = ep.done, ep.events
             self.terminal[sl] = ep.done & (ep.discount == 0)  # death, not a time limit
+            if "health" in ep.inventory_names:
+                health = ep.inventory[:, ep.inventory_names.index("health")].astype(np.float32)
+                self.health_change[sl] = np.diff(health, prepend=health[:1])
             if multi:
                 k, m = ep.extras["action_keys"], ep.extras["action_mouse"]
                 if k.shape[1] != keys.size or m.min() < 0 or m.max() >= mouse.size:
@@ -322,6 +328,7 @@ class SequenceLoader:
             "events": events,
             "task": s["task"],
             "task_reward": task_reward.astype(np.float32),
+            "health_change": self.health_change[idx],
             "relevant": s["relevant"],
             "single_image": s["single_image"],
             "episode": episode.astype(np.int64),

@@ -270,6 +270,15 @@ def loss_items(batch: dict, cfg: Config, device: torch.device | str = "cpu") -> 
             "continuation": ~single}
 
 
+def reward_target(batch: dict, cfg: Config) -> torch.Tensor:
+    """What the reward head learns (B, T): the task reward, plus `agent.health_reward` per health point
+    gained or lost where that departure is on."""
+    reward = batch["task_reward"].float()
+    if cfg.agent.health_reward:
+        reward = reward + cfg.agent.health_reward * batch["health_change"].float()
+    return reward
+
+
 def agent_terms(model: AgentModel, h: torch.Tensor, batch: dict, cfg: Config) -> tuple[dict, dict]:
     """BC, reward (and continuation) terms of `eq:bcrm` on features h (B, T, F) for one batch."""
     heads, space = model.heads, model.space
@@ -282,7 +291,7 @@ def agent_terms(model: AgentModel, h: torch.Tensor, batch: dict, cfg: Config) ->
     logits = heads.policy(h)  # (B, T, L, O)
     bc = L.mtp_nll(heads.policy.log_prob(logits, targets), mask)
 
-    reward = batch["task_reward"].to(h.device).float()
+    reward = reward_target(batch, cfg).to(h.device)
     r_targets, r_mask = L.mtp_targets(reward, heads.reward.distances)
     r_mask = r_mask & items["reward"][:, None, None]
     r_logits = heads.reward(h)  # (B, T, L, K)
