@@ -96,7 +96,7 @@ departures:
       - file: results/ablations/small/claims.md
         note: '"long context every 4 layers speeds inference" at small (every 2 vs every layer; 4e12 FLOPs/row, S = 2): fps ×1.06 [0.94, 1.19], inconclusive'
       - file: results/ablations_long/small/claims.md
-        note: 'same claim at 480 s per row: fps ×1.17, reproduced'
+        note: 'same claim at 1.6e13 FLOPs/row, S = 3 (bf16, two jobs sharing the CPU while timing): fps ×0.99 [0.70, 1.41], inconclusive'
 
   - id: training_budgets
     what: Each experiment row trains for a small fixed budget on the CPU instead of 48 hours.
@@ -115,7 +115,7 @@ departures:
       - file: results/ablations/small/claims.md
         note: 'equal FLOP budget 4e12 per row, S = 2 seeds (2026-12-17): 2 reproduced, 1 contradicted, 7 inconclusive of 10 claims (the 120 s wall-clock rows before it: 2 / 5 / 2 of 9)'
       - file: results/ablations_long/small/claims.md
-        note: '480 s per row with the fast recipe (lr 1e-3, batch 8, bootstrap_frac 0.25): 4 reproduced, 3 not reproduced, 2 inconclusive'
+        note: 'cascade_long, 1.6e13 FLOPs per row (4×), S = 3 seeds (2026-12-24, bf16): 2 reproduced, 1 contradicted, 7 inconclusive of 10 claims (its 480 s wall-clock predecessor, one seed per row: 4 reproduced, 3 not, 2 inconclusive of 9; docs/cascade.md)'
       - file: docs/cascade.md
         note: 'two rows at 480 s with the old recipe: x_loss 1,912 ± 95 → 2,120 ± 57, ramp 12,334 ± 610 → 3,180 ± 64 (FVD); with the fast recipe 763 ± 38 and 838 ± 26 — the recipe, not the 4× budget alone'
 
@@ -291,7 +291,7 @@ departures:
       - file: results/ablations/small/claims.md
         note: 'alternating lengths cut train-step time: ×0.41 [0.19, 0.87], reproduced (4e12 FLOPs/row, S = 2)'
       - file: results/ablations_long/small/claims.md
-        note: 'same claim at 480 s: ×0.46, reproduced'
+        note: 'same claim at 1.6e13 FLOPs/row, S = 3: ×0.32 [0.17, 0.60], reproduced'
 
   # ------------------------------------------------------------------ agent
   - id: lambda_095
