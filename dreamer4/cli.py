@@ -222,6 +222,15 @@ def _cmd_cascade_table(args):
     print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
 
 
+def _cmd_cascade_retime(args):
+    from dreamer4.experiments.retime import retime
+
+    rows = [r for item in args.rows for r in item.split(",") if r] if args.rows else None
+    paths = retime(args.profile, _spec_file(args.spec), rows, results_root=args.results, seeds=args.seeds,
+                   overrides=args.overrides)
+    print(f"re-timed {len(paths)} (row, seed) pairs; `dreamer4 cascade table` reads them", file=sys.stderr)
+
+
 def _cmd_cascade_compare(args):
     from dreamer4.report.reproduce import write_comparison
 
@@ -366,6 +375,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_spec_common(tb)
     tb.add_argument("--results", default="results", help="results root (default: %(default)s)")
     tb.set_defaults(func=_cmd_cascade_table)
+    rt = cas.add_parser("retime", help="time every current row's FPS again from its kept checkpoint, all in one "
+                                       "process (run it on an idle machine) → <row>/seed<S>.fps.json")
+    _add_spec_common(rt)
+    rt.add_argument("--rows", action="append", metavar="ID[,ID...]", help="only these rows (repeatable)")
+    rt.add_argument("--results", default="results", help="results root (default: %(default)s)")
+    rt.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S", help="only these seeds")
+    rt.set_defaults(func=_cmd_cascade_retime)
     cp = cas.add_parser("compare", help="a reproduction (--results DIR) beside the committed results, row by row "
                                         "and claim by claim, with intervals → DIR/.../reproduction.md")
     _add_spec_common(cp)

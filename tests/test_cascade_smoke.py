@@ -170,3 +170,34 @@ def test_a_rerun_into_fresh_folders_is_bit_identical_apart_from_timings(run, tmp
     text, summary = compare(CASCADE, "smoke", tmp_path / "results", run["kw"]["results_root"], run["overrides"])
     assert "| df | fvd |" in text and "| df | kvd |" in text and text.count("(bit-identical)") >= 2
     assert summary["rows"] == 1 and not {"df.fvd", "df.kvd"} & set(summary["differ"])
+
+
+def test_retime_replaces_the_runs_fps_and_the_table_says_so(run):
+    """`cascade retime` times k4 seed 0 again from its checkpoint; the tables read that FPS (the measured
+    record is not edited), other rows and metrics keep theirs; a pair with no checkpoint is a one-line error."""
+    from dreamer4.experiments.cascade import MeasureError
+    from dreamer4.experiments.results import fps_path, load_results
+    from dreamer4.experiments.retime import retime
+
+    spec = load_spec(CASCADE)
+    path = seed_path(run["root"] / "results", spec, "smoke", "k4", 0)
+    before = path.read_text()
+    (out,) = retime("smoke", CASCADE, ["k4"], results_root=run["root"] / "results", seeds=[0],
+                    overrides=run["overrides"], work_dir=run["root"] / "work", log=lambda s: None)
+    assert out == fps_path(path) and path.read_text() == before
+    again = json.loads(out.read_text())
+    assert again["config_hash"] == json.loads(before)["config_hash"] and again["metrics"]["fps"] > 0
+    rows = resolve(spec, "smoke", run["overrides"], check=False)
+    by_seed, _ = load_results(spec, "smoke", rows, run["root"] / "results")
+    k4 = by_seed["k4"][0]
+    assert k4["metrics"]["fps"] == again["metrics"]["fps"] and k4["retimed"]["file"] == str(out)
+    assert k4["metrics"]["fvd"] == json.loads(before)["metrics"]["fvd"]  # only the FPS moves
+    assert "retimed" not in by_seed["k4"][1] and "retimed" not in by_seed["df"][0]
+    from dreamer4.report.tables import build
+
+    table, _, _ = build(spec, "smoke", run["root"] / "results", run["overrides"])
+    assert any("re-timed after training" in n and "1 of 3 rows" in n for n in table.notes)
+    with pytest.raises(MeasureError, match="no checkpoint for row 'k4' seed 0"):
+        retime("smoke", CASCADE, ["k4"], results_root=run["root"] / "results", seeds=[0],
+               overrides=run["overrides"], work_dir=run["root"] / "elsewhere", log=lambda s: None)
+    fps_path(path).unlink()  # leave the module's results as the other tests expect them

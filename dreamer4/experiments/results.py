@@ -38,6 +38,29 @@ def seed_path(results_root: str | Path, spec, profile: str, row_id: str, seed: i
     return results_dir(results_root, spec, profile) / row_id / f"seed{seed}.json"
 
 
+def fps_path(path: Path) -> Path:
+    """Where `cascade retime` puts a (row, seed) result's re-timed FPS: beside it, `seed<S>.fps.json`."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.fps.json")
+
+
+def with_retimed_fps(record: dict, path: Path) -> dict:
+    """`record` with the FPS of its re-timing (`dreamer4.experiments.retime`) in place of the FPS timed
+    during the run, when a re-timing of the same config exists; `retimed` then holds its provenance."""
+    again = read_result(fps_path(path))
+    if again is None or again.get("config_hash") != record.get("config_hash") or not isinstance(again.get("metrics"), dict):
+        return record
+    metrics, timed = dict(record["metrics"]), again["metrics"]
+    if "sweep" in timed and isinstance(metrics.get("sweep"), list):
+        by_value = {str(p["value"]): p for p in timed["sweep"]}
+        metrics["sweep"] = [{**p, **{k: v for k, v in by_value.get(str(p.get("value")), {}).items() if k != "value"}}
+                            for p in metrics["sweep"]]
+    else:
+        metrics.update({k: v for k, v in timed.items() if k.startswith("fps")})
+    return {**record, "metrics": metrics,
+            "retimed": {"provenance": again.get("provenance"), "machine": again.get("machine"), "file": str(fps_path(path))}}
+
+
 def read_result(path: Path) -> dict | None:
     """A result file's content, or None if it is missing or unreadable (a hand-edited or foreign
     file; the suite's own writes are atomic)."""
@@ -72,16 +95,18 @@ def staleness(record: dict | None, row, spec) -> str | None:
 def load_results(spec, profile: str, rows: list, results_root: str | Path = "results"
                  ) -> tuple[dict[str, dict[int, dict]], dict[str, str]]:
     """({row id: {seed: current record}}, {row id: why seeds are missing}) for the tables. A row with
-    some seeds current appears in both (its missing seeds are named)."""
+    some seeds current appears in both (its missing seeds are named). A re-timed FPS replaces the run's
+    (`with_retimed_fps`)."""
     current: dict[str, dict[int, dict]] = {}
     missing: dict[str, str] = {}
     for row in rows:
         why_by_seed = {}
         for seed in row.seeds:
-            record = read_result(seed_path(results_root, spec, profile, row.id, seed))
+            path = seed_path(results_root, spec, profile, row.id, seed)
+            record = read_result(path)
             why = staleness(record, row.at_seed(seed), spec)
             if why is None:
-                current.setdefault(row.id, {})[seed] = record
+                current.setdefault(row.id, {})[seed] = with_retimed_fps(record, path)
             else:
                 why_by_seed[seed] = why
         if why_by_seed:

@@ -143,6 +143,13 @@ def cascade_table(spec: Spec, profile: str, rows: list[ResolvedRow], records: di
     if recs:
         notes.append(f"Ours: profile {profile}; " + "; ".join(hardware(recs)) + f"; precision "
                      f"{_precisions(recs)}; code {_commits(recs)}.")
+        retimed = [rec["retimed"] for rec in recs if rec.get("retimed")]
+        if retimed:
+            prov = retimed[0].get("provenance") or {}
+            cpu = (prov.get("machine") or {}).get("cpu", "?")
+            notes.append(f"FPS: re-timed after training from the rows' checkpoints in one process (`dreamer4 cascade "
+                         f"retime`; {len(retimed)} of {len(recs)} rows; code {_commits([{'code_version': prov}])}, "
+                         f"CPU {cpu}), in place of the FPS timed during the run.")
         budget = spec.budget.get(profile)
         if budget is not None:
             notes.append(f"Training: an equal compute budget of {budget:.3g} FLOPs per row (steps = budget / the "
