@@ -227,7 +227,7 @@ def _cmd_cascade_retime(args):
 
     rows = [r for item in args.rows for r in item.split(",") if r] if args.rows else None
     paths = retime(args.profile, _spec_file(args.spec), rows, results_root=args.results, seeds=args.seeds,
-                   overrides=args.overrides)
+                   overrides=args.overrides, rounds=args.rounds)
     print(f"re-timed {len(paths)} (row, seed) pairs; `dreamer4 cascade table` reads them", file=sys.stderr)
 
 
@@ -381,6 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--rows", action="append", metavar="ID[,ID...]", help="only these rows (repeatable)")
     rt.add_argument("--results", default="results", help="results root (default: %(default)s)")
     rt.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S", help="only these seeds")
+    rt.add_argument("--rounds", type=int, default=3, help="rounds over all pairs; FPS = the median (default: %(default)s)")
     rt.set_defaults(func=_cmd_cascade_retime)
     cp = cas.add_parser("compare", help="a reproduction (--results DIR) beside the committed results, row by row "
                                         "and claim by claim, with intervals → DIR/.../reproduction.md")

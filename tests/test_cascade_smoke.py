@@ -182,10 +182,12 @@ def test_retime_replaces_the_runs_fps_and_the_table_says_so(run):
     spec = load_spec(CASCADE)
     path = seed_path(run["root"] / "results", spec, "smoke", "k4", 0)
     before = path.read_text()
-    (out,) = retime("smoke", CASCADE, ["k4"], results_root=run["root"] / "results", seeds=[0],
+    (out,) = retime("smoke", CASCADE, ["k4"], results_root=run["root"] / "results", seeds=[0], rounds=2,
                     overrides=run["overrides"], work_dir=run["root"] / "work", log=lambda s: None)
     assert out == fps_path(path) and path.read_text() == before
     again = json.loads(out.read_text())
+    rounds = again["metrics"]["fps_detail"]["rounds"]
+    assert len(rounds) == 2 and again["metrics"]["fps"] == pytest.approx(sum(rounds) / 2)  # median of two
     assert again["config_hash"] == json.loads(before)["config_hash"] and again["metrics"]["fps"] > 0
     rows = resolve(spec, "smoke", run["overrides"], check=False)
     by_seed, _ = load_results(spec, "smoke", rows, run["root"] / "results")
@@ -197,6 +199,8 @@ def test_retime_replaces_the_runs_fps_and_the_table_says_so(run):
 
     table, _, _ = build(spec, "smoke", run["root"] / "results", run["overrides"])
     assert any("re-timed after training" in n and "1 of 3 rows" in n for n in table.notes)
+    with pytest.raises(MeasureError, match="rounds=0"):
+        retime("smoke", CASCADE, ["k4"], results_root=run["root"] / "results", rounds=0, overrides=run["overrides"])
     with pytest.raises(MeasureError, match="no checkpoint for row 'k4' seed 0"):
         retime("smoke", CASCADE, ["k4"], results_root=run["root"] / "results", seeds=[0],
                overrides=run["overrides"], work_dir=run["root"] / "elsewhere", log=lambda s: None)

@@ -5,7 +5,10 @@ the row's kept checkpoint, all pairs in one process, one after another (docs/cas
 beside another process's training, so one row's FPS over its seeds spreads by ±30–80% and the speed claims
 stay open. Re-timing reloads each pair's dynamics checkpoint (runs/<profile>/<experiment>/<row>-<hash>/)
 and the shared tokenizer, and runs the same `measure.measure_fps` under the same protocol on whatever the
-machine is now — meant to be an otherwise idle one. Each pair gets `<row>/seed<S>.fps.json` beside its
+machine is now — meant to be an otherwise idle one — in rounds: every pair once per round, the order
+reversed every other round (the machine's speed drifts over minutes: two single-pass re-timings of
+cascade_long, one after the other, differed by up to ×1.6 on the rows timed last), the pair's FPS the median
+over rounds. Each pair gets `<row>/seed<S>.fps.json` beside its
 result (the measured record is never edited); `results.load_results` reads the FPS from there when the
 config hash matches, and the table says so. Training, FVD and train-step timings are untouched.
 """
@@ -31,9 +34,10 @@ def _stderr(line: str) -> None:
 
 def retime(profile: str, spec_path: str | Path, rows: Iterable[str] | None = None, *,
            results_root: str | Path = "results", seeds: Iterable[int] | None = None,
-           overrides: Iterable[str] = (), work_dir: str | Path | None = None,
+           overrides: Iterable[str] = (), work_dir: str | Path | None = None, rounds: int = 3,
            log: Callable[[str], None] = _stderr) -> list[Path]:
-    """Re-time the FPS of every selected current (row, seed); the `.fps.json` files written, in order.
+    """Re-time the FPS of every selected current (row, seed) in `rounds` rounds over all of them; the
+    `.fps.json` files written, in order.
     `work_dir`: the one `cascade run` was given (default: runs/<profile>/<experiment>, shared stages in
     runs/<profile>/shared)."""
     import torch
@@ -41,6 +45,8 @@ def retime(profile: str, spec_path: str | Path, rows: Iterable[str] | None = Non
     from dreamer4.experiments.measure import _machine, _set_threads, load_dynamics, measure_fps, protocol
     from dreamer4.train.loop import resolve_device
 
+    if rounds < 1:
+        raise MeasureError(f"rounds={rounds}: re-timing needs at least one round")
     spec = load_spec(spec_path)
     chosen = select(resolve(spec, profile, overrides), rows)
     label = f"{spec.experiment}/{profile}"
@@ -70,26 +76,46 @@ def retime(profile: str, spec_path: str | Path, rows: Iterable[str] | None = Non
     for stage in DEFAULT_STAGES:
         if stage.name in ("dataset", "tokenizer"):
             shared[stage.name] = stage.run(first.config, shared, shared_dir)
+    tokenizer = shared["tokenizer"].tokenizer
+    models = []
+    for row, seed, path, run_dir in pairs:
+        _set_threads(row.config)
+        device = resolve_device(row.config.train.device)
+        # outside inference mode: the streaming path reads parameter versions
+        models.append((load_dynamics(row.config, run_dir, device), device))
+    points = [[(p.value, p.config) for p in row.sweep] if row.sweep else [(None, row.config)] for row, *_ in pairs]
+    timed: list[list[list[dict]]] = [[[] for _ in pts] for pts in points]  # pair → point → one per round
+    t0 = time.perf_counter()
+    for r in range(rounds):
+        # Every pair once per round, the order reversed every other round, so that a drift of the
+        # machine's speed over the minutes a round takes does not line up with the rows' order.
+        order = range(len(pairs)) if r % 2 == 0 else reversed(range(len(pairs)))
+        for k in order:
+            (model, device), (row, seed, _, _) = models[k], pairs[k]
+            _set_threads(row.config)
+            with torch.inference_mode():
+                for j, (_, pcfg) in enumerate(points[k]):
+                    timed[k][j].append(measure_fps(model, tokenizer.to(device), pcfg, protocol(pcfg)))
+        log(f"[{label}] round {r + 1}/{rounds}: {len(pairs)} pairs ({time.perf_counter() - t0:.0f}s)")
     written = []
-    for k, (row, seed, path, run_dir) in enumerate(pairs):
-        cfg, t0 = row.config, time.perf_counter()
-        _set_threads(cfg)
-        device = resolve_device(cfg.train.device)
-        model = load_dynamics(cfg, run_dir, device)  # outside inference mode: its streaming reads parameter versions
-        tokenizer = shared["tokenizer"].tokenizer.to(device)
-        prot = protocol(cfg)
-        with torch.inference_mode():
-            if row.sweep:
-                metrics = {"sweep": [{"value": p.value, **measure_fps(model, tokenizer, p.config, prot)}
-                                     for p in row.sweep]}
-            else:
-                metrics = measure_fps(model, tokenizer, cfg, prot)
-        record = run_record(cfg)
-        record.update(kind="fps re-timing", row=row.id, seed=seed, metrics=metrics, machine=_machine(device),
-                      wall_s=time.perf_counter() - t0)
-        out = atomic_write_json(fps_path(path), record)
-        written.append(out)
+    for k, (row, seed, path, _) in enumerate(pairs):
+        per_point = [_over_rounds(runs) for runs in timed[k]]
+        metrics = ({"sweep": [{"value": v, **m} for (v, _), m in zip(points[k], per_point)]} if row.sweep
+                   else per_point[0])
+        record = run_record(row.config)
+        record.update(kind="fps re-timing", row=row.id, seed=seed, rounds=rounds, metrics=metrics,
+                      machine=_machine(models[k][1]), wall_s=time.perf_counter() - t0)
+        written.append(atomic_write_json(fps_path(path), record))
         fps = metrics.get("fps", [p["fps"] for p in metrics.get("sweep", [])])
-        log(f"[{label}] {k + 1}/{len(pairs)} row {row.id} seed {seed}: fps {fps} "
-            f"({time.perf_counter() - t0:.0f}s) → {out}")
+        log(f"[{label}] row {row.id} seed {seed}: fps {fps} → {written[-1]}")
     return written
+
+
+def _over_rounds(runs: list[dict]) -> dict:
+    """One pair's FPS over the rounds: the median of the rounds' medians, their spread, every repeat."""
+    import statistics
+
+    fps = [m["fps"] for m in runs]
+    detail = dict(runs[0]["fps_detail"], rounds=fps, repeats=[x for m in runs for x in m["fps_detail"]["repeats"]])
+    return {"fps": statistics.median(fps), "fps_spread": statistics.stdev(fps) if len(fps) > 1 else 0.0,
+            "fps_detail": detail}
