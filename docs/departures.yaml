@@ -96,7 +96,7 @@ departures:
       - file: results/ablations/small/claims.md
         note: '"long context every 4 layers speeds inference" at small (every 2 vs every layer; 4e12 FLOPs/row, S = 2): fps ×1.06 [0.94, 1.19], inconclusive'
       - file: results/ablations_long/small/claims.md
-        note: 'same claim at 1.6e13 FLOPs/row, S = 3 (bf16, two jobs sharing the CPU while timing): fps ×0.99 [0.70, 1.41], inconclusive'
+        note: 'same claim at 1.6e13 FLOPs/row, S = 3 (bf16; FPS re-timed in 4 rounds by `cascade retime`): fps ×1.11 [0.99, 1.24], inconclusive'
 
   - id: training_budgets
     what: Each experiment row trains for a small fixed budget on the CPU instead of 48 hours.
