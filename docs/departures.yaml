@@ -392,9 +392,11 @@ departures:
     ours: >-
       `agent.health_reward` (0 by default: the paper's reward) adds that many reward units per health point
       gained or lost on entering a frame (the recorded `health` inventory), so imagined returns see damage
-      before a death; Crafter's own reward uses 0.1. The learned agents die of creatures' hits (zombies at
-      nightfall: results/diamond/small/deaths.md), which the task reward never sees and the continuation
-      head only sees at the last hit. Probe results: docs/agent.md.
+      before a death; Crafter's own reward uses 0.1. The learned agents die of creatures' hits (90–96% of
+      deaths, ≈ 80% after nightfall: results/diamond/small/deaths.md), which the task reward never sees and
+      the continuation head only sees at the last hit. Probe at 0.1, seeds 0–1 (docs/agent.md, session 13):
+      Dreamer 4's episodes 184 / 182 → 177 / 173 steps, deaths still 91–97% creatures — no gain, so the
+      default stays 0.
     switch: [agent.health_reward]
 
   - id: diamond_protocol
