@@ -15,7 +15,8 @@ Reads only result records and the spec (`dreamer4.experiments.diamond_spec`), ne
 - claims — per-seed values of each claim's kind (`diamond_spec.CLAIM_KINDS`) decided by the interval
   rules of `dreamer4.report.claims` (`ratio_interval`, `decide`): reproduced / contradicted /
   inconclusive, "not evaluated" when a row has no result.
-- `write_tables` — success.*, timing.*, crafter.*, calibration.md, summary.md, deaths.md, claims.json, diamond.md.
+- `write_tables` — success.*, timing.*, crafter.*, calibration.md, summary.md, deaths.md, claims.json, diamond.md
+  (deaths and the training data's terminations: `diamond_survival`).
 """
 
 from __future__ import annotations
@@ -27,10 +28,11 @@ from pathlib import Path
 from typing import Sequence
 
 from dreamer4.config import Config
-from dreamer4.envs.crafter import ACHIEVEMENTS, HEALTH_SOURCES, NEEDS
+from dreamer4.envs.crafter import ACHIEVEMENTS
 from dreamer4.envs.tasks import MILESTONES
 from dreamer4.experiments.diamond_spec import PAPER_NAMES, Spec
-from dreamer4.experiments.results import mean_interval
+from dreamer4.experiments.diamond_survival import death_lines, death_summary, termination_lines
+from dreamer4.experiments.results import mean_interval, wilson
 from dreamer4.io import atomic_write_json, atomic_write_text
 from dreamer4.report import claims as C
 from dreamer4.report.tables import DASH, Table, tex_escape, to_csv, to_markdown
@@ -44,17 +46,6 @@ def slug(name: str) -> str:
 # --------------------------------------------------------------------------- one evaluation
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, mid - half), min(1.0, mid + half))
-
-
 def crafter_score(rates_percent: Sequence[float]) -> float:
     """exp(mean ln(1 + s_i)) − 1 over the achievements' success rates s_i in percent (Hafner 2021)."""
     if not rates_percent:
@@ -66,25 +57,6 @@ def achievement_rates(episodes: list[dict]) -> dict[str, float]:
     """Success rate (%) of each of Crafter's 22 achievements: unlocked at least once in the episode."""
     n = len(episodes)
     return {a: (100.0 * sum(a in e["achievements"] for e in episodes) / n if n else 0.0) for a in ACHIEVEMENTS}
-
-
-NIGHT = 0.5  # daylight below which a death counts as at night (the contractor's night routine starts there)
-
-
-def death_summary(episodes: list[dict]) -> dict | None:
-    """What the episodes died of (the final blow's source, `envs.crafter.health_lost`) and the health
-    lost per episode by source; None for records made before episodes carried it."""
-    if not episodes or not all("death_cause" in e for e in episodes):
-        return None
-    n, died = len(episodes), [e for e in episodes if e["died"]]
-    by_cause = {k: sum(e["death_cause"] == k for e in died) for k in HEALTH_SOURCES}
-    return {"episodes": n, "deaths": len(died), "by_cause": by_cause,
-            "share_ci95": {k: list(wilson(c, len(died))) for k, c in by_cause.items()},
-            "ci_method": "Wilson over deaths (pooled episodes)",
-            "health_lost_per_episode": {k: statistics.fmean(e["health_lost"][k] for e in episodes)
-                                        for k in HEALTH_SOURCES},
-            "needs_at_death": {k: sum(k in e["needs_at_death"] for e in died) for k in NEEDS},
-            "at_night": sum(e.get("daylight_at_death") is not None and e["daylight_at_death"] < NIGHT for e in died)}
 
 
 def summarize(episodes: list[dict], min_success: float) -> dict:
@@ -376,28 +348,6 @@ def summary_lines(spec: Spec, results: dict[str, dict]) -> list[str]:
     return lines
 
 
-def death_lines(spec: Spec, results: dict[str, dict]) -> list[str]:
-    """deaths.md: per row, what its episodes died of (pooled over seeds) and the health lost by source."""
-    rows = [(r, results[r.id]["deaths"]) for r in spec.rows if (results.get(r.id) or {}).get("deaths")]
-    if not rows:
-        return []
-    lines = ["| row | episodes | deaths | " + " | ".join(f"killed by {k} [95% Wilson]" for k in HEALTH_SOURCES)
-             + " | health lost / episode (" + ", ".join(HEALTH_SOURCES) + ") | at 0 when killed ("
-             + ", ".join(NEEDS) + f") | at night (daylight < {NIGHT}) |",
-             "|---|---|---|" + "---|" * len(HEALTH_SOURCES) + "---|---|---|"]
-    for r, d in rows:
-        shares = []
-        for k in HEALTH_SOURCES:
-            a, b = d["share_ci95"][k]
-            c = d["by_cause"][k]
-            shares.append(f"{c} ({100 * c / d['deaths']:.0f}% [{100 * a:.0f}, {100 * b:.0f}])" if d["deaths"] else DASH)
-        lost = ", ".join(f"{d['health_lost_per_episode'][k]:.1f}" for k in HEALTH_SOURCES)
-        needs = ", ".join(str(d["needs_at_death"][k]) for k in NEEDS)
-        lines.append(f"| {r.name} | {d['episodes']} | {d['deaths']} | " + " | ".join(shares)
-                     + f" | {lost} | {needs} | {d['at_night']} |")
-    return lines
-
-
 # The issue's goals for the Dreamer 4 row at the small profile (issue 20), read off the result files.
 SURVIVAL_BEFORE = 180  # env steps: every learned agent's mean episode length under spec v1 (session 3)
 
@@ -418,29 +368,6 @@ def goal_lines(results: dict[str, dict], row: str = "dreamer4") -> list[str]:
         lines.append(f"| {seed} | {ratio_text(cal.get('reward'))} | {(cal.get('reward') or {}).get('verdict', DASH)} | "
                      f"{DASH if pos is None else f'{pos:.2f}'} | {DASH if length is None else f'{length:.0f}'} |")
     return lines
-
-
-def termination_lines(results: dict[str, dict]) -> list[str]:
-    """The training data's deaths (Clopper–Pearson intervals), from the first Phase 2 record that has them."""
-    for res in results.values():
-        for t in (res.get("training") or {}).values():
-            stats = (t.get("agent") or {}).get("terminations")
-            if not stats:
-                continue
-            lines = ["| source | split | episodes | deaths | share [95% CP] | per step [95% CP] | steps |",
-                     "|---|---|---|---|---|---|---|"]
-            for name, st in stats.items():
-                for split in ("train", "holdout"):
-                    s = st[split]
-                    if not s["episodes"]:
-                        continue
-                    a, b = s["death_share_ci"]
-                    c, d = s["rate_ci"]
-                    lines.append(f"| {name} ({st['root']}) | {split} | {s['episodes']} | {s['deaths']} | "
-                                 f"{100 * s['death_share']:.0f}% [{100 * a:.0f}, {100 * b:.0f}] | "
-                                 f"{s['rate_per_step']:.1e} [{c:.1e}, {d:.1e}] | {s['steps']} |")
-            return lines
-    return []
 
 
 # --------------------------------------------------------------------------- claims
