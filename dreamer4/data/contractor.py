@@ -54,7 +54,7 @@ from dreamer4.config import ContractorConfig
 from dreamer4.errors import ConfigError
 from dreamer4.data.contractor_world import (
     ACHIEVEMENT, ACTIONS, NOOP, DO, _DIRS, _MOVE, _MOVE_DIR, _NOISE_ACTIONS, _HERE, MILESTONES, _COLLECT, _PLACE_MILESTONE,
-    _MAKE_MILESTONE, _COOLDOWN, _NIGHT, _Plan, _Snap,
+    _MAKE_MILESTONE, _COOLDOWN, NIGHT, _Plan, _Snap,
 )
 from dreamer4.data.contractor_navigation import Navigation
 from dreamer4.data.contractor_progression import Progression
@@ -146,7 +146,7 @@ class Contractor(Survival, Progression, Navigation):
         light = s.world.daylight
         # The night routine (module docstring). A longer night, from light 0.85, starved the
         # contractor in its pocket; a shorter one (0.35) fed it to zombies.
-        self._night = light < _NIGHT
+        self._night = light < NIGHT
         self._dawn = light < 0.8 and light > self._light  # zombies linger until ~0.83
         self._light = light
         if s.inv["health"] < self._health:

@@ -43,7 +43,7 @@ _MAKE_MILESTONE = {"wood_pickaxe": "wood_pickaxe", "stone_pickaxe": "stone_picka
 _STATION_REACH = 30  # path cost up to which an existing table/furnace is reused, not rebuilt
 _PLAN_AGE = 40  # steps after which a cached path is recomputed
 _COOLDOWN = 20  # steps a goal without a path is skipped
-_NIGHT = 0.5  # daylight below which the night routine applies (tuned: 0.35 … 0.85 tried)
+NIGHT = 0.5  # daylight below which the night routine applies (tuned: 0.35 … 0.85 tried)
 
 
 @dataclass

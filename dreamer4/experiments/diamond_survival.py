@@ -6,13 +6,11 @@ from __future__ import annotations
 
 import statistics
 
+from dreamer4.data.contractor_world import NIGHT  # a death below it counts as at night: the contractor shelters there
 from dreamer4.envs.crafter import HEALTH_SOURCES, NEEDS
 from dreamer4.experiments.diamond_spec import Spec
 from dreamer4.experiments.results import wilson
 from dreamer4.report.tables import DASH
-
-NIGHT = 0.5  # daylight below which a death counts as at night (the contractor's night routine starts there)
-
 
 def death_summary(episodes: list[dict]) -> dict | None:
     """What the episodes died of (the final blow's source, `envs.crafter.health_lost`) and the health

@@ -76,7 +76,7 @@ def retime(profile: str, spec_path: str | Path, rows: Iterable[str] | None = Non
     for stage in DEFAULT_STAGES:
         if stage.name in ("dataset", "tokenizer"):
             shared[stage.name] = stage.run(first.config, shared, shared_dir)
-    tokenizer = shared["tokenizer"].tokenizer
+    tokenizer = shared["tokenizer"].tokenizer.to(resolve_device(first.config.train.device))
     models = []
     for row, seed, path, run_dir in pairs:
         _set_threads(row.config)
@@ -91,11 +91,11 @@ def retime(profile: str, spec_path: str | Path, rows: Iterable[str] | None = Non
         # machine's speed over the minutes a round takes does not line up with the rows' order.
         order = range(len(pairs)) if r % 2 == 0 else reversed(range(len(pairs)))
         for k in order:
-            (model, device), (row, seed, _, _) = models[k], pairs[k]
+            (model, _), (row, _, _, _) = models[k], pairs[k]
             _set_threads(row.config)
             with torch.inference_mode():
                 for j, (_, pcfg) in enumerate(points[k]):
-                    timed[k][j].append(measure_fps(model, tokenizer.to(device), pcfg, protocol(pcfg)))
+                    timed[k][j].append(measure_fps(model, tokenizer, pcfg, protocol(pcfg)))
         log(f"[{label}] round {r + 1}/{rounds}: {len(pairs)} pairs ({time.perf_counter() - t0:.0f}s)")
     written = []
     for k, (row, seed, path, _) in enumerate(pairs):
