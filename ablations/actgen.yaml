@@ -21,8 +21,10 @@
 #
 # Bump `version` when the measurement protocol or a verdict rule changes in a way `protocol` does
 # not capture. v2: three-way verdicts from the `level` bootstrap interval (was: a gap below `sigma`
-# standard errors is "not resolved"), and `claims`.
-version: 2
+# standard errors is "not resolved"), and `claims`. v3: `golden` — at small, every row trains the
+# golden recipe's dynamics stages on the shipped golden tokenizer (was: 450 steps of the profile's
+# recipe on a tokenizer trained here).
+version: 3
 experiment: actgen
 description: >-
   Action generalization (fig:actgen): PSNR/SSIM of 16-step action-conditioned generations from
@@ -36,19 +38,29 @@ base:
   # its tokenizer must not change because this experiment adds nether episodes).
   data_dir: data/{profile}-actgen
 
+# The world-model issue's recipe: at the recipe's profile (small) each row trains the recipe's
+# dynamics stages — diffusion-forcing pretraining with the context skip, then shortcut finetuning
+# from its weights (recipes/golden.yaml) — on the golden bundle's tokenizer, shared by every row and
+# never trained here. Only the tokenizer is reused: no row starts from dynamics weights that saw an
+# action label (the overworld-only row never sees a nether action). Other profiles train one stage
+# on a tokenizer of their own.
+golden:
+  recipe: recipes/golden.yaml
+  bundle: checkpoints/small
+
 profiles:
   # small: 2 × 80 episodes of 400 steps (≈ 64k frames, the cascade's data size) → 144 train
   # episodes, so the 10-hour point (0.39%) still labels one episode (a prefix needs > 127 equal
-  # episodes to be non-empty at 10/2541). Six dynamics models × 450 steps.
+  # episodes to be non-empty at 10/2541). Six dynamics models, each the recipe's 10,000 + 1,000
+  # steps at one thread, so that `actgen run --jobs 2` trains two rows at once on a 2-core machine
+  # (≈ 35 min per row per process on an AVX-512 BF16 CPU; docs/actgen.md).
   small:
     collect.episodes: 80
     collect.length: 400
-    train.steps: 450  # ≈ 5 min per model on an AMX CPU (bf16); ≈ 2.5× that on AVX2 (fp32)
+    train.threads: 1
 
 tokenizer:
-  profiles:
-    small:
-      train.steps: 1800
+  profiles: {}  # small: the golden bundle's tokenizer (`golden`); smoke/gpu/paper: the profile's budget
 
 protocol:
   horizon: 16     # generated frames per window (paper: 16-step generations)

@@ -205,7 +205,7 @@ def _cmd_cascade_run(args):
                     *([f"--rows={','.join(rows)}"] if rows else []),
                     *([f"--measure={args.measure}"] if args.measure else []),
                     *([f"--stages={args.stages}"] if args.stages else []), *args.overrides]
-            run_parallel(argv, seeds, args.jobs)
+            run_parallel([*argv, "--seeds", *map(str, seeds)], args.jobs)
             return
         run_cascade(args.profile, spec, rows, measure, stages=stages, overrides=args.overrides,
                     results_root=args.results, seeds=args.seeds or None, claims=args.claims)

@@ -164,6 +164,32 @@ def load_world_model(source: str | Path = "golden", profile: str = "small",
     return WorldModel(cfg=cfg, tokenizer=tokenizer, dynamics=dynamics, cards=cards, source=label)
 
 
+def unpack_run(run_dir: str | Path, cfg: Config, module: torch.nn.Module, steps: int) -> Path:
+    """Write one verified bundle part as a run folder (`config.yaml` + `checkpoints/last.pt`, model
+    weights only), the layout the training stages and `load_tokenizer` read; returns `run_dir`."""
+    from dreamer4.config_load import dump_yaml
+    from dreamer4.train.checkpoint import save_checkpoint
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(dump_yaml(cfg))
+    save_checkpoint(run_dir / "checkpoints" / "last.pt", step=int(steps), model=module.state_dict())
+    return run_dir
+
+
+def load_tokenizer_part(source: str | Path = "golden", profile: str = "small",
+                        device: str | torch.device = "cpu") -> tuple[torch.nn.Module, Config, dict]:
+    """A bundle's tokenizer alone (sha256 and card checked as `load_world_model` does), with its config
+    and card: what an experiment that may reuse only the tokenizer reads (action generalization)."""
+    bundle = golden_dir(profile) if str(source) == "golden" else Path(source)
+    if not bundle.is_dir():
+        raise WorldModelError(f"no world-model bundle at {str(bundle)!r}; "
+                              f"{'the golden model is trained by `make golden-model`' if str(source) == 'golden' else 'expected a bundle folder'}")
+    card = read_card(bundle, "tokenizer")
+    cfg = _card_config(card, bundle / "tokenizer.json")
+    return _load_part(bundle, "tokenizer", cfg, card, device), cfg, card
+
+
 def _run_config(run_dir: Path) -> Config:
     path = run_dir / "config.yaml"
     if not path.is_file():

@@ -87,8 +87,13 @@ def test_spec_resolves_at_every_profile(spec, profile):
     rows = resolve_actgen(spec, profile)  # builds every dynamics model on the meta device
     tok = tokenizer_config(spec, rows, profile)
     assert tok.tokenizer == rows[0].config.tokenizer and tok.data_dir == "data/{profile}-actgen"
-    if profile == "small":
-        assert tok.train.steps == 1800 and rows[0].config.train.steps == 450  # step budgets, never the clock
+    if profile == "small":  # the golden recipe's step budgets (never the clock), on the shipped tokenizer
+        (name, pre), = rows[0].stages
+        assert (name, pre.train.steps, rows[0].config.train.steps) == ("pretrain", 10000, 1000)
+        assert not pre.objective.shortcut and rows[0].config.objective.shortcut and pre.dynamics.context_skip
+        assert spec.golden_at("small").bundle.name == "small"
+    else:
+        assert rows[0].stages == () and spec.golden_at(profile) is None
 
 
 def _write_spec(tmp_path, edit):
@@ -108,7 +113,8 @@ def _write_spec(tmp_path, edit):
     (lambda d: (d["panels"][1].update(full="overworld_only"), d.pop("claims")), "must label every episode"),
     (lambda d: d["panels"][1].update(rows=["nope"]), "unknown row 'nope'"),
     (lambda d: d["panels"][1].update(eval_domains=["end"]), "eval_domains"),
-    (lambda d: d["tokenizer"]["profiles"]["small"].update({"tokenizer.patch": 4}), "only train.* keys"),
+    (lambda d: d["tokenizer"].update(profiles={"smoke": {"tokenizer.patch": 4}}), "only train.* keys"),
+    (lambda d: d["tokenizer"].update(profiles={"small": {"train.steps": 9}}), "tokenizer.profiles.small: the recipe"),
     (lambda d: d["protocol"].update(windows=0), "windows must be an integer"),
     (lambda d: d["protocol"]["profiles"].update(laptop={"windows": 2}), "unknown profile 'laptop'"),
     (lambda d: d["rows"][0]["paper"].pop("hours"), "missing required key 'hours'"),
@@ -131,6 +137,10 @@ def _write_spec(tmp_path, edit):
     (lambda d: d["claims"][1].update(id="amount_gap_psnr"), "claims[1]: id must be a unique lower-case identifier"),
     (lambda d: d["claims"][0].pop("threshold"), "claims[0]: missing required key 'threshold'"),
     (lambda d: d["claims"][0].update(tolerance=0.1), "claims[0]: unknown key 'tolerance'"),
+    # golden: both paths required; the recipe must load; its profile's budgets are the recipe's
+    (lambda d: d["golden"].pop("bundle"), "golden: missing required key 'bundle'"),
+    (lambda d: d["golden"].update(recipe="recipes/nope.yaml"), "golden: recipe"),
+    (lambda d: d["profiles"]["small"].update({"train.steps": 450}), "profiles.small: train.steps would override"),
 ])
 def test_spec_is_strict(tmp_path, edit, message):
     path = _write_spec(tmp_path, edit)
@@ -453,6 +463,54 @@ def test_smoke_end_to_end(spec, smoke_run):
     assert header.startswith("panel,id,model") and "psnr_gap_verdict" in header
     assert "Summary:" in out["claims_md"].read_text() and out["claims_csv"].read_text().startswith("id,name,panel")
     assert out["tex"].read_text().startswith("% actgen") and "\\begin{tabular}" in out["tex"].read_text()
+
+
+@pytest.mark.slow
+def test_golden_rows_train_the_recipe_stages_on_the_bundles_tokenizer(smoke_run, tmp_path):
+    """At a recipe's profile every row pretrains, then finetunes from those weights, on the bundle's
+    tokenizer (unpacked, never trained); the record names both stages and the tokenizer's sha256, and
+    a changed pretraining stage makes the result stale."""
+    from dreamer4.world_model import export_world_model, read_card
+
+    paths = smoke_run["paths"]
+    runs = paths["work_dir"]
+    tok_run = next((runs / "shared").glob("tokenizer-*"))
+    bundle = tmp_path / "bundle"
+    export_world_model(tok_run, next(runs.glob("actions_all-*")) / "dynamics", bundle)
+    recipe = tmp_path / "recipe.yaml"
+    recipe.write_text(yaml.safe_dump({
+        "version": 1, "profile": "smoke", "base": ["data_dir=elsewhere", "dynamics.context_skip=true"],
+        "domains": ["overworld", "nether"], "tokenizer": ["train.steps=1"],
+        "pretrain": ["objective.shortcut=false", "train.steps=3"], "finetune": ["objective.shortcut=true", "train.steps=2"],
+        "eval": {"sampled": ["sampling.steps=2"]}, "seeds": [0]}))
+    spec_path = _write_spec(tmp_path, lambda d: d.update(golden={"recipe": str(recipe), "bundle": str(bundle)}))
+    spec = load_actgen_spec(spec_path)
+    out = {"results_root": tmp_path / "results", "data_dir": paths["data_dir"], "work_dir": tmp_path / "runs"}
+    logs = []
+    records = run_actgen("smoke", spec_path, rows=["actions_0h", "actions_all"], log=logs.append, **out)
+    assert not any("tokenizer (train)" in line for line in logs)
+    rows = {r.id: r for r in resolve_actgen(spec, "smoke", check=False)}
+    sha = read_card(bundle, "tokenizer")["sha256"]
+    for rec in records:
+        row = rows[rec["row"]["id"]]
+        (name, pre_cfg), = row.stages
+        assert name == "pretrain" and not pre_cfg.objective.shortcut and row.config.objective.shortcut
+        assert pre_cfg.dynamics.context_skip and row.config.data_dir == pre_cfg.data_dir != "elsewhere"
+        train = rec["metrics"]["train"]
+        assert train["stages"]["pretrain"]["steps"] == 3 and train["stages"]["dynamics"]["steps"] == 2
+        assert rec["protocol"]["tokenizer_sha256"] == sha == rec["metrics"]["tokenizer"]["sha256"]
+        assert rec["stages"]["pretrain"]["config_hash"] == rec["protocol"]["stages"]["pretrain"]
+        run = tmp_path / "runs" / f"{row.id}-{row.config_hash}"
+        assert (run / "pretrain" / "checkpoints" / "last.pt").is_file()
+        assert current(rec, row, spec, spec.protocol_at("smoke")) is None
+    # the latents are the bundle's tokenizer's, cached under its sha256
+    assert (tmp_path / "runs" / "shared" / f"latents-golden-{sha[:12]}").is_dir()
+    # another pretraining stage → stale, though the final stage's config is the same
+    recipe.write_text(recipe.read_text().replace("train.steps=3", "train.steps=4"))
+    spec2 = load_actgen_spec(spec_path)
+    row2 = resolve_actgen(spec2, "smoke", check=False)[0]
+    assert row2.config_hash == rows["actions_0h"].config_hash
+    assert "protocol changed" in current(records[0], row2, spec2, spec2.protocol_at("smoke"))
 
 
 @pytest.mark.slow

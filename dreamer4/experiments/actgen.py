@@ -36,6 +36,7 @@ Dimension letters: N windows, T = C + H frames per window, B windows per generat
 
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import sys
@@ -50,13 +51,16 @@ from dreamer4.records import config_hash
 from dreamer4.data.episodes import DOMAINS
 from dreamer4.experiments.actgen_spec import (
     SPEC_PATH,
+    RECIPE_STAGES,
+    GoldenSource,
+    context_frames,
     current,
     load_actgen_spec,
     measured_protocol,
     resolve_actgen,
     tokenizer_config,
 )
-from dreamer4.experiments.cascade import Progress, make_record, read_result, result_path, results_dir
+from dreamer4.experiments.cascade import Progress, claim, make_record, read_result, result_path, results_dir
 from dreamer4.experiments.windows import Windows, generate_pixels, holdout_windows, summarise, tokenizer_ceiling
 from dreamer4.experiments.resolve import select
 from dreamer4.experiments.spec import ResolvedRow, Spec
@@ -145,35 +149,58 @@ def write_frames(path: str | Path, win: Windows, pixels: np.ndarray, cfg: Config
 # --------------------------------------------------------------------------- shared stages and rows
 
 
-def prepare_shared(tok_cfg: Config, protocol: dict, eval_domains: Iterable[str], data_dir: Path, work_dir: Path,
-                   progress: Callable) -> dict:
-    """Dataset (both domains), tokenizer, latent cache, evaluation windows and their ceiling."""
-    from dreamer4.data.collect import collect
-    from dreamer4.train.encode import encode_dataset, load_tokenizer
-    from dreamer4.train.loop import resolve_device
+def shared_tokenizer(tok_cfg: Config, data_dir: Path, work_dir: Path, golden: GoldenSource | None,
+                     progress: Callable) -> tuple[Path, str, dict]:
+    """The run folder of the tokenizer every row shares, a name for its latent cache, and what the
+    records say of it: trained here (`tok_cfg`), or the golden bundle's, unpacked once (never trained)."""
     from dreamer4.train.tokenizer import train_tokenizer
 
-    for domain in DOMAINS:
-        progress(f"stage dataset ({domain})")
-        ds = collect(tok_cfg, out=data_dir, domain=domain)  # resumable: skips recorded episodes
+    if golden is not None:
+        from dreamer4.world_model import load_tokenizer_part, unpack_run
+
+        card = golden.tokenizer_card()
+        name = f"golden-{str(card.get('sha256'))[:12]}"
+        tok_dir = work_dir / "shared" / f"tokenizer-{name}"
+        if not (tok_dir / "checkpoints" / "last.pt").is_file():  # written last, atomically
+            progress(f"stage tokenizer (the bundle's: {golden.bundle})")
+            tok, cfg, card = load_tokenizer_part(golden.bundle)
+            unpack_run(tok_dir, cfg, tok, card.get("steps") or 0)
+        about = {"source": str(golden.bundle), "sha256": card.get("sha256"), "steps": card.get("steps"),
+                 "psnr": None, "lpips_backbone": ((card.get("trained") or {}).get("provenance") or {}).get("lpips_backbone")}
+        return tok_dir, name, about
     tok_hash = config_hash(tok_cfg)
     tok_dir = work_dir / "shared" / f"tokenizer-{tok_hash}"
     done = tok_dir / "results.json"
     if not (done.is_file() and json.loads(done.read_text()).get("config_hash") == tok_hash):
         progress("stage tokenizer (train)")
         train_tokenizer(tok_cfg, run_dir=tok_dir, data_dir=data_dir)
+    trained = json.loads(done.read_text())
+    return tok_dir, tok_hash, {"psnr": trained.get("final", {}).get("psnr"),
+                               "lpips_backbone": trained.get("provenance", {}).get("lpips_backbone")}
+
+
+def prepare_shared(tok_cfg: Config, protocol: dict, eval_domains: Iterable[str], data_dir: Path, work_dir: Path,
+                   progress: Callable, golden: GoldenSource | None = None) -> dict:
+    """Dataset (both domains), tokenizer, latent cache, evaluation windows and their ceiling."""
+    from dreamer4.data.collect import collect
+    from dreamer4.train.encode import encode_dataset, load_tokenizer
+    from dreamer4.train.loop import resolve_device
+
+    for domain in DOMAINS:
+        progress(f"stage dataset ({domain})")
+        ds = collect(tok_cfg, out=data_dir, domain=domain)  # resumable: skips recorded episodes
+    tok_dir, tok_name, tok_about = shared_tokenizer(tok_cfg, data_dir, work_dir, golden, progress)
     progress("stage latents (encode)")
-    lat_dir = encode_dataset(tok_cfg, run_dir=tok_dir, data_dir=data_dir, out=work_dir / "shared" / f"latents-{tok_hash}")
+    lat_dir = encode_dataset(tok_cfg, run_dir=tok_dir, data_dir=data_dir, out=work_dir / "shared" / f"latents-{tok_name}")
     device = resolve_device(tok_cfg.train.device)
     tok, tok_info = load_tokenizer(tok_dir, tok_cfg, device)
-    C = measured_protocol(protocol, tok_cfg)["context"]
+    C = context_frames(protocol, tok_cfg)
     progress("stage evaluation windows")
     windows = holdout_windows(ds, lat_dir, eval_domains, protocol["windows"], C, protocol["horizon"])
     ceiling = {d: {k: v[k] for k in ("psnr", "ssim", "windows")}
                for d, v in tokenizer_ceiling(tok, windows, protocol["batch"]).items()}
-    return {"dataset": ds, "data_dir": data_dir, "tokenizer": tok, "tokenizer_info": tok_info,
-            "tokenizer_results": json.loads(done.read_text()), "latents_dir": lat_dir, "windows": windows,
-            "ceiling": ceiling, "device": device}
+    return {"dataset": ds, "data_dir": data_dir, "tokenizer": tok, "tokenizer_info": tok_info | tok_about,
+            "latents_dir": lat_dir, "windows": windows, "ceiling": ceiling, "device": device}
 
 
 def measure(row: ResolvedRow, shared: dict, out_dir: Path, protocol: dict, progress: Callable,
@@ -186,13 +213,19 @@ def measure(row: ResolvedRow, shared: dict, out_dir: Path, protocol: dict, progr
 
     cfg = row.config
     labels = label_stats(shared["dataset"], cfg.loader)
-    run_dir = out_dir / "dynamics"
-    done = run_dir / "results.json"
-    if done.is_file() and json.loads(done.read_text()).get("config_hash") == row.config_hash:
-        record = json.loads(done.read_text())
-    else:
-        progress(f"train dynamics ({labels['episodes']}/{labels['train_episodes']} train episodes labelled)")
-        record = train_dynamics(cfg, run_dir=run_dir, latents_dir=shared["latents_dir"], data_dir=shared["data_dir"])
+    init, trained = None, {}
+    for name, stage_cfg in [*row.stages, ("dynamics", cfg)]:  # each stage continues from the previous one
+        run_dir = out_dir / name
+        done = run_dir / "results.json"
+        if done.is_file() and json.loads(done.read_text()).get("config_hash") == config_hash(stage_cfg):
+            record = json.loads(done.read_text())
+        else:
+            progress(f"train {name} ({labels['episodes']}/{labels['train_episodes']} train episodes labelled)")
+            record = train_dynamics(stage_cfg, run_dir=run_dir, latents_dir=shared["latents_dir"],
+                                    data_dir=shared["data_dir"], init_from=init)
+        init = run_dir / "checkpoints" / "last.pt"
+        trained[name] = {k: record.get(k) for k in ("config_hash", "steps", "train_time_s", "stopped_by",
+                                                    "train_step_s")}
     device = shared["device"]
     model = DynamicsModel.from_config(cfg).to(device)
     load_model_weights(run_dir / "checkpoints" / "last.pt", model, map_location=device)
@@ -211,10 +244,9 @@ def measure(row: ResolvedRow, shared: dict, out_dir: Path, protocol: dict, progr
         "labels": labels,
         "ceiling": shared["ceiling"],
         "train": {k: record.get(k) for k in ("steps", "train_time_s", "stopped_by", "train_step_s", "params")}
-        | {"holdout_loss": final.get("holdout_loss"), "rollout_mse": final.get("rollout_mse")},
-        "tokenizer": shared["tokenizer_info"]
-        | {"psnr": shared["tokenizer_results"].get("final", {}).get("psnr"),
-           "lpips_backbone": shared["tokenizer_results"].get("provenance", {}).get("lpips_backbone")},
+        | {"holdout_loss": final.get("holdout_loss"), "rollout_mse": final.get("rollout_mse")}
+        | ({"stages": trained} if row.stages else {}),
+        "tokenizer": shared["tokenizer_info"],
         "device": str(device),
     }
 
@@ -225,11 +257,14 @@ def _stderr(line: str) -> None:
 
 def run_actgen(profile: str, spec_path: str | Path = SPEC_PATH, rows: Iterable[str] | None = None, *,
                overrides: Iterable[str] = (), results_root: str | Path = "results", data_dir: str | Path | None = None,
-               work_dir: str | Path | None = None, log: Callable[[str], None] = _stderr) -> list[dict]:
+               work_dir: str | Path | None = None, log: Callable[[str], None] = _stderr,
+               prepare_only: bool = False, claims: str | Path | None = None) -> list[dict]:
     """Measure every (selected) row without a current result; return the selected rows' records.
     `data_dir` / `work_dir`: the dataset folder (default: the spec's `data_dir`) and the folder of
     the shared stages and row runs (default `runs/<profile>/actgen`); where, not what, so they are
-    not part of any config."""
+    not part of any config. `prepare_only`: the shared stages alone (if any row needs measuring).
+    `claims`: a folder shared with other processes (`--jobs`, `cascade.run_parallel`): a row is
+    measured by whichever process claims it first; rows measured elsewhere are left out."""
     spec = load_actgen_spec(spec_path)
     protocol = spec.protocol_at(profile)
     resolved = resolve_actgen(spec, profile, overrides)
@@ -256,18 +291,26 @@ def run_actgen(profile: str, spec_path: str | Path = SPEC_PATH, rows: Iterable[s
     eval_domains = [d for d in DOMAINS if any(d in p.eval_domains for p in spec.panels)]
     progress = Progress(label, len(todo), log)
     log(f"[{label}] {len(todo)} of {len(chosen)} rows to measure: {', '.join(r.id for r in todo)}")
-    shared = prepare_shared(tok_cfg, protocol, eval_domains, data_dir, root, progress)
+    shared = prepare_shared(tok_cfg, protocol, eval_domains, data_dir, root, progress, spec.golden_at(profile))
+    if prepare_only:
+        return []
     for k, row in enumerate(todo):
+        if claims is not None and not claim(claims, row.id, row.config.seed):
+            continue
         progress.start_row(row, f"{k + 1}/{len(todo)}")
         t0 = time.perf_counter()
         metrics = measure(row, shared, root / f"{row.id}-{row.config_hash}", protocol, progress,
                           frames=frames_path(results_root, spec.spec, profile, row.id))
         record = make_record(spec.spec, profile, row, metrics, time.perf_counter() - t0)
-        record["protocol"] = measured_protocol(protocol, row.config)
+        record["protocol"] = measured_protocol(protocol, row, spec)
+        if row.stages:  # the earlier stages' resolved configs, beside the final stage's `config`
+            from dreamer4.records import to_dict
+
+            record["stages"] = {name: {"config_hash": config_hash(c), "config": to_dict(c)} for name, c in row.stages}
         atomic_write_json(result_path(results_root, spec.spec, profile, row.id), record)
         records[row.id] = record
         progress.end_row()
-    return [records[r.id] for r in chosen]
+    return [records[r.id] for r in chosen if r.id in records]
 
 
 # --------------------------------------------------------------------------- command line
@@ -275,8 +318,17 @@ def run_actgen(profile: str, spec_path: str | Path = SPEC_PATH, rows: Iterable[s
 
 def _cmd_run(args) -> None:
     rows = [r for item in args.rows for r in item.split(",") if r] if args.rows else None
-    run_actgen(args.profile, args.spec, rows, overrides=args.overrides, results_root=args.results,
-               data_dir=args.data, work_dir=args.work_dir)
+    common = dict(overrides=args.overrides, results_root=args.results, data_dir=args.data, work_dir=args.work_dir)
+    if args.jobs > 1:  # shared stages here, then the rows as a work queue over `jobs` processes
+        from dreamer4.experiments.cascade import run_parallel
+
+        run_actgen(args.profile, args.spec, rows, prepare_only=True, **common)
+        argv = ["actgen", "run", "--spec", args.spec, "--profile", args.profile, "--results", args.results,
+                *([f"--rows={','.join(rows)}"] if rows else []), *([f"--data={args.data}"] if args.data else []),
+                *([f"--work-dir={args.work_dir}"] if args.work_dir else []), *args.overrides]
+        run_parallel(argv, args.jobs)
+        return
+    run_actgen(args.profile, args.spec, rows, claims=args.claims, **common)
 
 
 def _cmd_table(args) -> None:
@@ -292,6 +344,10 @@ def _cmd_show(args) -> None:
 
     spec = load_actgen_spec(args.spec)
     print(format_rows(spec.spec, resolve_actgen(spec, args.profile, args.overrides), args.profile), end="")
+    golden = spec.golden_at(args.profile)
+    if golden is not None:
+        print(f"\nstages per row: {' → '.join(RECIPE_STAGES)} of {golden.recipe} (shown: the last), on the tokenizer "
+              f"of {golden.bundle} (sha256 {str(golden.tokenizer_card().get('sha256'))[:12]}…)")
     p = spec.protocol_at(args.profile)
     print(f"\nprotocol: {p}\npanels: " + "; ".join(f"{q.id}: {', '.join(q.rows)} on {'+'.join(q.eval_domains)} "
                                                    f"(0% = {q.zero}, 100% = {q.full})" for q in spec.panels))
@@ -314,4 +370,7 @@ def add_parser(sub) -> None:
             p.add_argument("--rows", action="append", metavar="ID[,ID...]", help="only these rows (repeatable)")
             p.add_argument("--data", default=None, help="dataset folder (default: the spec's data_dir)")
             p.add_argument("--work-dir", default=None, help="shared stages and row runs (default: runs/<profile>/actgen)")
+            p.add_argument("--jobs", type=int, default=1, metavar="N",
+                           help="measure rows in N processes at once (one thread each suits a 2-core machine)")
+            p.add_argument("--claims", default=None, help=argparse.SUPPRESS)  # --jobs's work queue
         p.set_defaults(func=func)

@@ -12,8 +12,18 @@ only the action labels (`loader.action_label_frac`, `loader.action_label_domains
 an error, so two rows differ in their labels alone. Claims name a known panel, a row of that panel,
 a metric, an expectation (`EXPECTS`) and a finite threshold (a fraction in [0, 1] for `rel_above`).
 
+`golden` (optional): `recipe` (a golden-model recipe, `dreamer4.experiments.golden`) and `bundle` (a
+world-model bundle folder). At the recipe's profile every row trains the recipe's dynamics stages —
+`pretrain`, then `finetune` from its weights — on the bundle's tokenizer, which all rows share and
+none trains (the world-model issue: action generalization "may reuse only the golden *tokenizer*").
+A row's config is then profile → recipe `base` → recipe stage → spec `base` → `profiles.<profile>` →
+rows, per stage: the final (`finetune`) stage is `ResolvedRow.config`, the pretraining its
+`stages`. The recipe's `data_dir` / `runs_dir` are left out (where, not what: the rows keep the
+spec's data). At other profiles rows train one stage on a tokenizer of their own, as without `golden`.
+
 A result is current when its config hash and the spec version match (`cascade.staleness`) and it
-was measured under the same protocol (`MEASURE_KEYS`, the context resolved to frames).
+was measured under the same protocol (`MEASURE_KEYS`, the context resolved to frames; at a recipe's
+profile also the earlier stages' config hashes and the shared tokenizer's sha256).
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ from typing import Any, Iterable
 
 from dreamer4.config import REPO_ROOT, Config
 from dreamer4.config_load import closest_keys
+from dreamer4.errors import ConfigError
 from dreamer4.data.episodes import DOMAINS
 from dreamer4.experiments.results import staleness
 from dreamer4.experiments.resolve import resolve
@@ -46,7 +57,10 @@ METRICS = ("psnr", "ssim")
 LABEL_KEYS = ("loader.action_label_frac", "loader.action_label_domains")  # all a row may change
 
 TOP_KEYS = ("version", "experiment", "description", "metrics", "base", "profiles", "rows",
-            "tokenizer", "protocol", "panels", "claims")
+            "tokenizer", "protocol", "panels", "claims", "golden")
+GOLDEN_KEYS = ("recipe", "bundle")
+RECIPE_STAGES = ("pretrain", "finetune")  # trained in this order; the last is the evaluated model
+WHERE_KEYS = ("data_dir", "runs_dir")  # recipe overrides the rows do not take (where, not what)
 ROW_KEYS = ("id", "name", "overrides", "paper", "note")
 PAPER_KEYS = ("hours", "psnr_rel", "ssim_rel")
 PANEL_KEYS = ("id", "name", "figure", "eval_domains", "zero", "full", "rows")
@@ -89,6 +103,21 @@ class ActgenClaim:
 
 
 @dataclass(frozen=True)
+class GoldenSource:
+    """Rows at `profile` train the recipe's dynamics stages on `bundle`'s tokenizer (module docstring)."""
+
+    recipe: Path
+    bundle: Path
+    profile: str
+    overrides: dict  # stage → the recipe's dotted overrides (base + stage, without WHERE_KEYS)
+
+    def tokenizer_card(self) -> dict:
+        from dreamer4.world_model import read_card
+
+        return read_card(self.bundle, "tokenizer")
+
+
+@dataclass(frozen=True)
 class ActgenSpec:
     spec: Spec  # the generic part (rows, base, profiles), for `resolve` and the result records
     tokenizer: dict  # profile → `train.*` overrides of the shared tokenizer's training
@@ -96,9 +125,14 @@ class ActgenSpec:
     protocol_profiles: dict  # profile → protocol overrides
     panels: tuple[Panel, ...]
     claims: tuple[ActgenClaim, ...] = ()
+    golden: GoldenSource | None = None
 
     def protocol_at(self, profile: str) -> dict:
         return {**self.protocol, **self.protocol_profiles.get(profile, {})}
+
+    def golden_at(self, profile: str) -> GoldenSource | None:
+        """The golden source where rows train its recipe (its profile), else None."""
+        return self.golden if self.golden is not None and self.golden.profile == profile else None
 
 
 def _check_protocol(data: Any, where: str, required: bool) -> dict:
@@ -244,24 +278,64 @@ def load_actgen_spec(path: str | Path = SPEC_PATH) -> ActgenSpec:
         claims.append(_check_claim(c, f"{where}: claims[{i}]", {p.id: p for p in panels}, claim_ids))
         claim_ids.add(claims[-1].id)
 
+    golden = _check_golden(data.get("golden"), f"{where}: golden", profiles, tokenizer)
+
     spec = Spec(path=path, version=version, experiment=data["experiment"],
                 description=str(data.get("description") or ""), metrics=METRICS, base=base, profiles=profiles,
                 rows=tuple(rows), sweep=None, claims=())
     return ActgenSpec(spec=spec, tokenizer=tokenizer, protocol=protocol, protocol_profiles=protocol_profiles,
-                      panels=tuple(panels), claims=tuple(claims))
+                      panels=tuple(panels), claims=tuple(claims), golden=golden)
+
+
+def _check_golden(data: Any, where: str, profiles: dict, tokenizer: dict) -> GoldenSource | None:
+    if data is None:
+        return None
+    from dreamer4.experiments.golden import load_recipe
+
+    _check_keys(data, GOLDEN_KEYS, where, required=GOLDEN_KEYS)
+    paths = {}
+    for key in GOLDEN_KEYS:
+        if not isinstance(data[key], str) or not data[key]:
+            _fail(where, f"{key} must be a path (relative to the repository), got {data[key]!r}")
+        paths[key] = Path(data[key]) if Path(data[key]).is_absolute() else REPO_ROOT / data[key]
+    try:
+        recipe = load_recipe(paths["recipe"])
+    except ConfigError as e:
+        _fail(where, str(e))
+    profile = recipe.raw["profile"]
+    if profile in tokenizer:
+        _fail(f"{where.rsplit(':', 1)[0]}: tokenizer.profiles.{profile}", "the recipe's profile uses the bundle's "
+              f"tokenizer {str(paths['bundle'])!r}, never trained here; drop this entry")
+    if "train.steps" in profiles.get(profile, {}):
+        _fail(f"{where.rsplit(':', 1)[0]}: profiles.{profile}", "train.steps would override both recipe stages' "
+              f"budgets at the recipe's profile; the recipe {str(paths['recipe'])!r} sets them")
+    overrides = {stage: [o for o in [*(recipe.raw.get("base") or []), *recipe.raw[stage]]
+                         if o.split("=", 1)[0].strip() not in WHERE_KEYS] for stage in RECIPE_STAGES}
+    return GoldenSource(recipe=paths["recipe"], bundle=paths["bundle"], profile=profile, overrides=overrides)
 
 
 def resolve_actgen(spec: ActgenSpec, profile: str, overrides: Iterable[str] = (), check: bool = True) -> list[ResolvedRow]:
     """Every row at `profile` (generic resolution), plus this experiment's checks: rows differ from
     the first row in action labels only, and every panel's zero / full rows are 0% / 100% labelled."""
-    rows = resolve(spec.spec, profile, overrides, check=check)
+    import dataclasses
+
     from dreamer4.experiments.resolve import config_diff
 
+    golden = spec.golden_at(profile)
+    if golden is None:
+        rows = resolve(spec.spec, profile, overrides, check=check)
+        stages = [rows]
+    else:  # one resolution per recipe stage; the last is the rows' config, the others their `stages`
+        stages = [resolve(spec.spec, profile, [*golden.overrides[s], *overrides], check=check) for s in RECIPE_STAGES]
+        rows = [dataclasses.replace(final, stages=tuple((name, st[i].config) for name, st in
+                                                        zip(RECIPE_STAGES[:-1], stages[:-1])))
+                for i, final in enumerate(stages[-1])]
     where = f"{spec.spec.path} at profile {profile!r}"
-    for row in rows[1:]:
-        extra = [k for k in config_diff(rows[0].config, row.config) if k not in LABEL_KEYS]
-        if extra:  # unreachable through load_actgen_spec; guards hand-built specs
-            _fail(f"{where}: row {row.id!r}", f"differs from {rows[0].id!r} in {extra}, not only in action labels")
+    for stage in stages:
+        for row in stage[1:]:
+            extra = [k for k in config_diff(stage[0].config, row.config) if k not in LABEL_KEYS]
+            if extra:  # unreachable through load_actgen_spec; guards hand-built specs
+                _fail(f"{where}: row {row.id!r}", f"differs from {stage[0].id!r} in {extra}, not only in action labels")
     by_id = {r.id: r for r in rows}
     for panel in spec.panels:
         zero, full = by_id[panel.zero].config.loader, by_id[panel.full].config.loader
@@ -286,11 +360,24 @@ def tokenizer_config(spec: ActgenSpec, rows: list[ResolvedRow], profile: str) ->
 # --------------------------------------------------------------------------- current results
 
 
-def measured_protocol(protocol: dict, cfg: Config) -> dict:
-    """The protocol values that define a measurement, with the context resolved to frames."""
+def context_frames(protocol: dict, cfg: Config) -> int:
+    """The protocol's context in frames (null = the dynamics context − 1)."""
+    return cfg.dynamics.transformer.context - 1 if protocol["context"] is None else protocol["context"]
+
+
+def measured_protocol(protocol: dict, row: ResolvedRow, spec: ActgenSpec) -> dict:
+    """The protocol values that define a measurement, with the context resolved to frames; at a
+    recipe's profile also what the row's model stands on: its earlier stages' config hashes and the
+    shared tokenizer's sha256 (the bundle's card)."""
     out = {k: protocol[k] for k in MEASURE_KEYS}
-    if out["context"] is None:
-        out["context"] = cfg.dynamics.transformer.context - 1
+    out["context"] = context_frames(protocol, row.config)
+    if row.stages:
+        from dreamer4.records import config_hash
+
+        out["stages"] = {name: config_hash(cfg) for name, cfg in row.stages}
+    golden = spec.golden_at(row.config.profile)
+    if golden is not None:
+        out["tokenizer_sha256"] = golden.tokenizer_card().get("sha256")
     return out
 
 
@@ -298,7 +385,7 @@ def current(record: dict | None, row: ResolvedRow, spec: ActgenSpec, protocol: d
     """None if `record` is a current result of `row` under `protocol`; else why not."""
     why = staleness(record, row, spec.spec)
     if why is None:
-        measured = measured_protocol(protocol, row.config)
+        measured = measured_protocol(protocol, row, spec)
         if record.get("protocol") != measured:
             why = f"protocol changed ({record.get('protocol')} → {measured})"
     return why

@@ -389,9 +389,10 @@ def claim(folder: str | Path, row_id: str, seed: int) -> bool:
     return True
 
 
-def run_parallel(argv: list[str], seeds: tuple[int, ...], jobs: int, log: Callable[[str], None] = _stderr) -> None:
-    """Measure the pairs in `jobs` processes at once (`dreamer4 cascade run --jobs N`), as a work queue:
-    each runs `python -m dreamer4 <argv> --seeds <seeds> --claims <folder>` over every pair, in the
+def run_parallel(argv: list[str], jobs: int, log: Callable[[str], None] = _stderr) -> None:
+    """Measure the pairs in `jobs` processes at once (`dreamer4 cascade run --jobs N`, and `actgen run
+    --jobs N` with rows for pairs), as a work queue:
+    each runs `python -m dreamer4 <argv> --claims <folder>` over every pair, in the
     same order, and measures the next pair no other process has claimed — so the processes stay busy
     until the last pair, whatever the number of seeds (a seed per process left one core idle for a
     third of a 3-seed run). The caller has run the shared stages first, so the processes only load
@@ -404,12 +405,12 @@ def run_parallel(argv: list[str], seeds: tuple[int, ...], jobs: int, log: Callab
 
     folder = tempfile.mkdtemp(prefix="dreamer4-claims-")
     try:
-        cmd = [sys.executable, "-m", "dreamer4", *argv, "--seeds", *map(str, seeds), "--claims", folder]
-        log(f"[cascade] {jobs} jobs sharing the pairs: {' '.join(cmd[2:])}")
+        cmd = [sys.executable, "-m", "dreamer4", *argv, "--claims", folder]
+        log(f"[{argv[0]}] {jobs} jobs sharing the work: {' '.join(cmd[2:])}")
         procs = [subprocess.Popen(cmd) for _ in range(max(1, jobs))]
         codes = [p.wait() for p in procs]
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     bad = [f"job {i} exited {rc}" for i, rc in enumerate(codes) if rc]
     if bad:
-        raise MeasureError("parallel cascade jobs failed: " + "; ".join(bad))
+        raise MeasureError(f"parallel {argv[0]} jobs failed: " + "; ".join(bad))

@@ -58,7 +58,6 @@ from pathlib import Path
 from typing import Sequence
 
 from dreamer4.config import Config
-from dreamer4.config_load import dump_yaml
 from dreamer4.errors import ConfigError
 from dreamer4.records import run_record
 from dreamer4.io import atomic_write_json
@@ -208,8 +207,7 @@ def choose_world_model(cfg: Config) -> WorldModelChoice:
     source = cfg.diamond.world_model
     if source == "runs":
         return WorldModelChoice(source, cfg.path(cfg.runs_dir))
-    from dreamer4.train.checkpoint import save_checkpoint
-    from dreamer4.world_model import load_world_model
+    from dreamer4.world_model import load_world_model, unpack_run
 
     wm = load_world_model(source, profile=cfg.profile)
     card = wm.cards["dynamics"]
@@ -219,10 +217,7 @@ def choose_world_model(cfg: Config) -> WorldModelChoice:
                 "steps": card.get("steps")}
     if not (root / "world_model.json").is_file():
         for part, module in (("tokenizer", wm.tokenizer), ("dynamics", wm.dynamics)):
-            (root / part).mkdir(parents=True, exist_ok=True)
-            (root / part / "config.yaml").write_text(dump_yaml(wm.cfg))
-            save_checkpoint(root / part / "checkpoints" / "last.pt", step=int(wm.cards[part].get("steps") or 0),
-                            model=module.state_dict())
+            unpack_run(root / part, wm.cfg, module, wm.cards[part].get("steps") or 0)
         atomic_write_json(root / "dynamics" / "world_model.json", identity)
         atomic_write_json(root / "world_model.json", identity)
     return WorldModelChoice(source, root, card_config=wm.cfg, identity=identity)

@@ -172,6 +172,10 @@ class ResolvedRow:
     model: dict = dataclasses.field(default_factory=dict)  # `check_config`'s summary ({} unchecked)
     seeds: tuple[int, ...] = (0,)
     flops_per_step: float | None = None  # with a spec budget: the count `train.steps` was derived from
+    # Training stages run before `config`'s, in order, as (name, config): e.g. a recipe's pretraining,
+    # whose weights `config`'s training continues from (actgen at a recipe's profile). `config` is the
+    # row's final stage: the model that is evaluated and whose hash identifies the row.
+    stages: tuple[tuple[str, Config], ...] = ()
 
     @property
     def config_hash(self) -> str:
@@ -184,7 +188,8 @@ class ResolvedRow:
             return dataclasses.replace(cfg, seed=seed, loader=dataclasses.replace(cfg.loader, seed=seed))
 
         return dataclasses.replace(self, config=seeded(self.config),
-                                   sweep=tuple(SweepPoint(p.value, seeded(p.config)) for p in self.sweep))
+                                   sweep=tuple(SweepPoint(p.value, seeded(p.config)) for p in self.sweep),
+                                   stages=tuple((name, seeded(cfg)) for name, cfg in self.stages))
 
 
 # --------------------------------------------------------------------------- loading
