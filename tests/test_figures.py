@@ -83,7 +83,7 @@ def write_actgen(root: Path) -> None:
     spec = A.load_actgen_spec()
     protocol = spec.protocol_at(PROFILE)
     rows = A.resolve_actgen(spec, PROFILE, check=False)
-    C = A.measured_protocol(protocol, rows[0].config)["context"]
+    C = A.measured_protocol(protocol, rows[0], spec)["context"]
     H, n = protocol["horizon"], protocol["windows"]
     rng = np.random.default_rng(0)
     domain = ["overworld"] * n + ["nether"] * n
@@ -113,7 +113,7 @@ def write_actgen(root: Path) -> None:
              "train": {"steps": 4, "params": 40_000}, "tokenizer": {"params": 25_000}, "device": "cpu"}
         A.write_frames(A.frames_path(root, spec.spec, PROFILE, row.id), win, pixels, row.config, labelled > 0)
         record = make_record(spec.spec, PROFILE, row, m, 1.0)
-        record["protocol"] = A.measured_protocol(protocol, row.config)
+        record["protocol"] = A.measured_protocol(protocol, row, spec)
         atomic_write_json(result_path(root, spec.spec, PROFILE, row.id), record)
 
 

@@ -85,7 +85,8 @@ def _wrong_context_tau(mp):
 
 
 def _slow_sampler(mp):
-    """Every sampler step takes twice as long (same frames)."""
+    """Every sampler step takes ten times as long (same frames): far beyond the gate's −25% and
+    beyond the ×2 swings of wall time on a loaded machine, so the test does not hinge on the load."""
     from dreamer4.sampling import InteractiveSampler
 
     step = InteractiveSampler.step
@@ -93,7 +94,7 @@ def _slow_sampler(mp):
     def planted(self, *args, **kwargs):
         t0 = time.perf_counter()
         out = step(self, *args, **kwargs)
-        time.sleep(time.perf_counter() - t0)
+        time.sleep(9 * (time.perf_counter() - t0))
         return out
 
     mp.setattr(InteractiveSampler, "step", planted)
