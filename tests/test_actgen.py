@@ -29,6 +29,7 @@ from dreamer4.experiments.actgen_report import (
     claims_csv,
     decide_above,
     evaluate_claims,
+    models_note,
     normalise,
     relative_scores,
     render_claims,
@@ -457,7 +458,8 @@ def test_smoke_end_to_end(spec, smoke_run):
 
     out = write_tables("smoke", results_root=paths["results_root"])
     md = out["md"].read_text()
-    for name in ("No actions (0 h)", "Overworld actions only", "Paper PSNR rel."):
+    for name in ("No actions (0 h)", "Overworld actions only", "Paper PSNR rel.", "Models: every row's dynamics "
+                 "model starts from scratch: dynamics (4 steps, shortcut forcing), on a tokenizer trained here"):
         assert name in md
     header = out["csv"].read_text().splitlines()[0]
     assert header.startswith("panel,id,model") and "psnr_gap_verdict" in header
@@ -503,6 +505,10 @@ def test_golden_rows_train_the_recipe_stages_on_the_bundles_tokenizer(smoke_run,
         run = tmp_path / "runs" / f"{row.id}-{row.config_hash}"
         assert (run / "pretrain" / "checkpoints" / "last.pt").is_file()
         assert current(rec, row, spec, spec.protocol_at("smoke")) is None
+        assert models_note(rec).startswith("Models: every row's dynamics model starts from scratch: pretrain "
+                                            "(3 steps, diffusion forcing + context skip) → dynamics (2 steps, "
+                                            f"shortcut forcing + context skip), on the shipped golden tokenizer "
+                                            f"(sha256 {sha[:12]}); generations ")
     # the latents are the bundle's tokenizer's, cached under its sha256
     assert (tmp_path / "runs" / "shared" / f"latents-golden-{sha[:12]}").is_dir()
     # another pretraining stage → stale, though the final stage's config is the same

@@ -253,6 +253,33 @@ def _paper_hours(paper: dict) -> str:
     return "overworld only" if h is None else f"{h:g} of {TOTAL_HOURS} h ({_share(h / TOTAL_HOURS)})"
 
 
+def models_note(record: dict) -> str | None:
+    """How the rows' models were made, from a result file: each training stage's objective and
+    steps, the tokenizer (the shipped bundle's, by sha256, or trained here), the sampler; None for a
+    record without its config."""
+    if "config" not in record:
+        return None
+    m, cfg = record["metrics"], record["config"]
+    configs = {name: s["config"] for name, s in record.get("stages", {}).items()} | {"dynamics": cfg}
+    steps = m["train"].get("stages") or {"dynamics": {"steps": m["train"].get("steps")}}
+
+    def objective(c: dict) -> str:
+        o = c["objective"]
+        name = "shortcut forcing" if o["shortcut"] else "diffusion forcing"
+        return name + (" + context skip" if c["dynamics"].get("context_skip") else "")
+
+    stages = " → ".join(f"{name} ({steps[name]['steps']:,} steps, {objective(configs[name])})"
+                        for name in configs if name in steps)
+    tok = m["tokenizer"]
+    trained = tok.get("step")
+    where = (f"the shipped golden tokenizer (sha256 {tok['sha256'][:12]})" if tok.get("sha256")
+             else "a tokenizer trained here" + (f" ({trained:,} steps)" if trained else ""))
+    s = cfg["sampling"]
+    sampler = "mean prediction" if s.get("mean") else f"sampled, K = {s['steps']}"
+    return (f"Models: every row's dynamics model starts from scratch: {stages}, on {where}; generations {sampler}, "
+            f"context signal {s['context_signal']:g}.")
+
+
 def build_table(spec: ActgenSpec, profile: str, rows: list[ResolvedRow], records: dict[str, dict],
                 missing: dict[str, str]):
     """One line per (panel, row): labels, absolute PSNR / SSIM, relative scores with their intervals
@@ -335,6 +362,7 @@ def build_table(spec: ActgenSpec, profile: str, rows: list[ResolvedRow], records
                      f"frame on uint8 against the recorded frames; N = holdout windows ({p0['windows']} per domain, "
                      f"the same windows and noise for every model); the no-action model is evaluated unlabeled. "
                      f"Tokenizer ceiling (true latents decoded): {ceil}.")
+        notes += [n for n in [models_note(recs[0])] if n]
         notes.append("One training seed per row: the intervals cover evaluation noise only (windows, generation "
                      "noise), not training noise.")
         notes.append("; ".join(hardware(recs)) + ".")
