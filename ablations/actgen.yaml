@@ -53,7 +53,7 @@ profiles:
   # episodes, so the 10-hour point (0.39%) still labels one episode (a prefix needs > 127 equal
   # episodes to be non-empty at 10/2541). Six dynamics models, each the recipe's 10,000 + 1,000
   # steps at one thread, so that `actgen run --jobs 2` trains two rows at once on a 2-core machine
-  # (≈ 35 min per row per process on an AVX-512 BF16 CPU; docs/actgen.md).
+  # (measured: 63 min per row per process on a 2-core AVX-512 BF16 CPU, two rows at once; docs/actgen.md).
   small:
     collect.episodes: 80
     collect.length: 400
