@@ -71,5 +71,15 @@ def test_actgen_verdicts_are_read_from_the_claims_file(tmp_path):
     assert "Claims not rendered for the current results" in scorecard.render("smoke", results)
     paths["claims_csv"].unlink()
     assert "Claims not rendered for the current results" in scorecard.render("smoke", results)
-    (results / "actgen" / "smoke" / "actions_0h.json").unlink()
+    # a row without a current result: scored only once the table has marked its claims "not evaluated"
+    (results / "actgen" / "smoke" / "actions_10h.json").unlink()
+    write_tables("smoke", results_root=results)
+    text = scorecard.render("smoke", results)
+    assert "Rows without a current result (actions_10h: no result)" in text
+    assert "| **not evaluated (no current result: actions_10h)** |" in text
+    assert "action labels improve PSNR (all vs no actions) | **reproduced** |" in text
+    (results / "actgen" / "smoke" / "actions_all.json").unlink()  # the claims file now decides claims without it
+    assert "Claims not rendered for the current results" in scorecard.render("smoke", results)
+    for rid in ("actions_0h", "actions_100h", "actions_1000h", "overworld_only"):
+        (results / "actgen" / "smoke" / f"{rid}.json").unlink()
     assert "Not current (no result): run `make table-actgen PROFILE=smoke`" in scorecard.render("smoke", results)

@@ -92,18 +92,25 @@ def _actgen_lines(profile: str, results: Path) -> list[str]:
             stale[rid] = why
         if rec:
             records.append(rec)
-    if stale:
+    if len(stale) == len(resolved):
         lines += [f"Not current ({'; '.join(sorted(set(stale.values())))[:200]}): run "
                   f"`make table-actgen PROFILE={profile}`; the last table is not scored.", ""]
         return lines
     # The verdicts and intervals are the table's own (claims.csv, `actgen_report.evaluate_claims`): read,
-    # never recomputed here. A claims file from another spec version or claim set is not scored.
+    # never recomputed here. A claims file from another spec version or claim set is not scored, nor one
+    # that decides a claim standing on a row without a current result (the table says "not evaluated").
     path = folder / "claims.csv"
     claims = list(csv.DictReader(path.open())) if path.is_file() else []
     want = [c.id for c in spec.claims]
-    if [c["id"] for c in claims] != want or any(c["spec_version"] != str(spec.spec.version) for c in claims):
-        return lines + [f"Claims not rendered for the current results (`{path.name}` missing or from another "
-                        f"spec version): run `dreamer4 actgen table --profile {profile}`.", ""]
+    panels = {p.id: p for p in spec.panels}
+    needs = {c.id: {c.row, panels[c.panel].zero, panels[c.panel].full} for c in spec.claims}
+    if ([c["id"] for c in claims] != want or any(c["spec_version"] != str(spec.spec.version) for c in claims)
+            or any(needs[c["id"]] & stale.keys() and c["verdict"] != C.NOT_EVALUATED for c in claims)):
+        return lines + [f"Claims not rendered for the current results (`{path.name}` missing, from another "
+                        f"spec version or older than them): run `dreamer4 actgen table --profile {profile}`.", ""]
+    if stale:
+        lines += [f"Rows without a current result ({', '.join(f'{k}: {v}' for k, v in stale.items())[:300]}): "
+                  f"the claims that need them are not evaluated; run `make table-actgen PROFILE={profile}`.", ""]
     windows = {c["panel"]: c["windows"] for c in claims if c["windows"]}
     lines += [f"One model per row (one training seed: the intervals cover evaluation noise only); N = windows per "
               f"panel: {', '.join(f'{p} {n}' for p, n in windows.items()) or '—'}; code · CPU · precision: "
