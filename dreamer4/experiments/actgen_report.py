@@ -152,11 +152,9 @@ def evaluate_claims(spec: ActgenSpec, scores: dict, missing: dict[str, str] | No
     reproduced. Never a guessed number."""
     out, missing = [], missing or {}
     for c in spec.claims:
-        panel = next(p for p in spec.panels if p.id == c.panel)
         s = scores.get(c.panel, {}).get(c.metric)
         if s is None or c.row not in s["rows"]:
-            need = [c.row] if s is not None else [rid for rid in dict.fromkeys((panel.zero, panel.full, c.row))
-                                                  if rid in missing]
+            need = [c.row] if s is not None else [rid for rid in spec.claim_rows(c) if rid in missing]
             why = f"no current result: {', '.join(need)}" if need else f"panel {c.panel} not scored"
             out.append(ClaimVerdict(c, NOT_EVALUATED, reason=why))
             continue
@@ -362,7 +360,8 @@ def build_table(spec: ActgenSpec, profile: str, rows: list[ResolvedRow], records
                      f"frame on uint8 against the recorded frames; N = holdout windows ({p0['windows']} per domain, "
                      f"the same windows and noise for every model); the no-action model is evaluated unlabeled. "
                      f"Tokenizer ceiling (true latents decoded): {ceil}.")
-        notes += [n for n in [models_note(recs[0])] if n]
+        if note := models_note(recs[0]):
+            notes.append(note)
         notes.append("One training seed per row: the intervals cover evaluation noise only (windows, generation "
                      "noise), not training noise.")
         notes.append("; ".join(hardware(recs)) + ".")

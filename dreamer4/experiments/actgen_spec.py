@@ -134,6 +134,11 @@ class ActgenSpec:
         """The golden source where rows train its recipe (its profile), else None."""
         return self.golden if self.golden is not None and self.golden.profile == profile else None
 
+    def claim_rows(self, claim: ActgenClaim) -> tuple[str, ...]:
+        """The rows a claim stands on: its panel's zero and full references, and its own row."""
+        panel = next(p for p in self.panels if p.id == claim.panel)
+        return tuple(dict.fromkeys((panel.zero, panel.full, claim.row)))
+
 
 def _check_protocol(data: Any, where: str, required: bool) -> dict:
     _check_keys(data, PROTOCOL_KEYS, where, required=PROTOCOL_KEYS if required else ())

@@ -102,8 +102,7 @@ def _actgen_lines(profile: str, results: Path) -> list[str]:
     path = folder / "claims.csv"
     claims = list(csv.DictReader(path.open())) if path.is_file() else []
     want = [c.id for c in spec.claims]
-    panels = {p.id: p for p in spec.panels}
-    needs = {c.id: {c.row, panels[c.panel].zero, panels[c.panel].full} for c in spec.claims}
+    needs = {c.id: set(spec.claim_rows(c)) for c in spec.claims}
     if ([c["id"] for c in claims] != want or any(c["spec_version"] != str(spec.spec.version) for c in claims)
             or any(needs[c["id"]] & stale.keys() and c["verdict"] != C.NOT_EVALUATED for c in claims)):
         return lines + [f"Claims not rendered for the current results (`{path.name}` missing, from another "
