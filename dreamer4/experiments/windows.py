@@ -103,6 +103,12 @@ def summarise(pixels: list[np.ndarray], win: Windows) -> dict:
 def tokenizer_ceiling(tok, win: Windows, batch: int) -> dict:
     """PSNR / SSIM of the tokenizer decoding the *true* latents of the generated frames (context
     prefilled the same way): the best a perfect dynamics model could score."""
+    return summarise([ceiling_pixels(tok, win, batch)], win)
+
+
+def ceiling_pixels(tok, win: Windows, batch: int) -> np.ndarray:
+    """uint8 (N, H, h, w, 3): the tokenizer's decoding of every window's true horizon latents (the
+    frames `tokenizer_ceiling` scores)."""
     import torch
 
     from dreamer4.sampling import StreamDecoder
@@ -117,7 +123,7 @@ def tokenizer_ceiling(tok, win: Windows, batch: int) -> dict:
             dec.prefill(z[:, :C])
             frames = [dec(z[:, t:t + 1]) for t in range(C, C + win.horizon)]
             pixels.append(to_uint8(torch.cat(frames, dim=1)).cpu().numpy())
-    return summarise(pixels, win)
+    return np.concatenate(pixels)
 
 
 def generate_pixels(model, tok, cfg: Config, win: Windows, *, batch: int, seed: int, actions: bool = True
