@@ -15,7 +15,9 @@
 # v3 (sitting 12): the reward head on the uniform half (`agent.reward_items: uniform`; the paper's
 #   mixture is the A/B row) and half of the weaker-player windows at an episode's end
 #   (`agent.extra_end_frac: 0.5`), both from probes that moved the heads' calibration to within ×2.
-version: 3
+# v4 (sitting 16): calibration on 256 holdout windows (`diamond.calibration_windows`, was 64: 5 recorded
+#   rewards, too few to decide the ×2 goal); training and the played episodes are v3's.
+version: 4
 experiment: diamond
 description: >-
   Offline diamond challenge on Crafter: behavioural cloning from scratch and on the world model, with

@@ -422,8 +422,9 @@ class DiamondConfig:
     # "golden" = the shipped bundle `checkpoints/<profile>/` (`dreamer4.world_model`), else a bundle folder.
     world_model: str = "runs"
     # Holdout windows (context + horizon frames each) of the calibration report (reward per step and
-    # termination rate, predicted vs recorded, teacher-forced and imagined).
-    calibration_windows: int = 64
+    # termination rate, predicted vs recorded, teacher-forced and imagined). 256 since sitting 16: at 64 the
+    # small holdout held 5 recorded rewards, too few to decide the ×2 goal either way (37 at 256).
+    calibration_windows: int = 256
 
     def __post_init__(self):
         if not self.world_model:

@@ -25,7 +25,7 @@ import torch
 from dreamer4.experiments.diamond import checkpoint_path, learned_actor
 from dreamer4.experiments.diamond_play import ContractorActor, fresh_worlds, play_chunk
 from dreamer4.experiments.diamond_spec import load_spec, row_config, seeded, with_world_model
-from dreamer4.experiments.windows import Windows, generate_pixels, spread_starts
+from dreamer4.experiments.windows import Windows, ceiling_pixels, generate_pixels, spread_starts
 from dreamer4.io import atomic_write_json
 from dreamer4.metrics.image import psnr
 from dreamer4.records import code_version, run_record
@@ -74,11 +74,13 @@ def windows(episodes, tok, context: int, horizon: int, n: int, label: str) -> Wi
 
 
 def scores(model, tok, cfg, win: Windows) -> dict:
-    """Per-window mean PSNR over the horizon: the model's continuation and copy-last-frame."""
+    """Per-window mean PSNR over the horizon: the model's continuation, copy-last-frame, and the
+    tokenizer's ceiling (its decoding of the true latents: the best any dynamics model can score)."""
     gen = generate_pixels(model, tok, cfg, win, batch=16, seed=0)
     truth = win.image[:, win.context:]
     copy = np.repeat(win.image[:, win.context - 1:win.context], win.horizon, axis=1)
-    return {"model": psnr(gen, truth, cap_db=100.0).mean(1), "copy": psnr(copy, truth, cap_db=100.0).mean(1)}
+    return {name: psnr(pix, truth, cap_db=100.0).mean(1)
+            for name, pix in (("model", gen), ("copy", copy), ("ceiling", ceiling_pixels(tok, win, batch=16)))}
 
 
 def bootstrap(x: np.ndarray, y: np.ndarray | None = None, n: int = 2000, seed: int = 0) -> list[float]:
@@ -139,11 +141,13 @@ def main(argv=None) -> int:
                                                      "move": float(np.mean((actions >= 1) & (actions <= 4))),
                                                      "other": float(np.mean(actions > 4))},
                                     "psnr": float(s["model"].mean()), "copy_psnr": float(s["copy"].mean()),
+                                    "ceiling_psnr": float(s["ceiling"].mean()),
+                                    "below_ceiling_db": float((s["ceiling"] - s["model"]).mean()),
                                     "gain_db": float(gain.mean()), "gain_ci95": bootstrap(gain),
                                     "gain_per_window": gain.tolist()}
         lo, hi = bootstrap(gain)
         print(f"{label:12s} windows {len(win.ids):3d}: model {s['model'].mean():.2f} dB, copy {s['copy'].mean():.2f}, "
-              f"gain {gain.mean():+.2f} [{lo:+.2f}, {hi:+.2f}]; still frames {still:.0%}, "
+              f"ceiling {s['ceiling'].mean():.2f}, gain {gain.mean():+.2f} [{lo:+.2f}, {hi:+.2f}]; still frames {still:.0%}, "
               f"noop {np.mean(actions == 0):.0%}")
     diff = per[args.row].mean() - per["contractor"].mean()
     result["gain_difference_db"] = float(diff)
