@@ -59,9 +59,10 @@ ADDED_LATER = {ObjectiveConfig: {"bootstrap_frac": None}, DynamicsConfig: {"spat
 # (`config_hash(cfg, agent=True)`: Phase 2 / Phase 3 runs and diamond rows) hash the real value.
 # reward_items: default "relevant" until 2026-12-18, "all" until 2026-12-24 (sitting 12), now "uniform"
 # (issue 20); continuation_weight: "window" until 2026-12-24, now "step"; extra_end_frac: 0 until sitting 12,
-# now 0.5; imagine.value_warmup: 0 until sitting 12, now 500.
+# now 0.5; imagine.value_warmup: 0 until sitting 12, now 500; diamond.calibration_windows: 64 until sitting 16,
+# now 256 (an evaluation setting of the diamond rows, which no world model reads).
 WORLD_MODEL_BLIND = {AgentConfig: {"reward_items": "relevant", "continuation_weight": "window", "extra_end_frac": 0.0},
-                     ImagineConfig: {"value_warmup": 0}}
+                     ImagineConfig: {"value_warmup": 0}, DiamondConfig: {"calibration_windows": 64}}
 
 
 def _sections(d: dict, cls: type, target: type) -> list[dict]:
