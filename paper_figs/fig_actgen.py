@@ -115,7 +115,7 @@ def plot(data: dict):
     note = _undefined_note(amount["scores"])
     if note:
         ax.text(0.02, 0.98, note, transform=ax.transAxes, ha="left", va="top", fontsize=6.5, color="0.3")
-    ax.legend(loc="lower right", ncol=2)
+    ax.legend(loc="upper left", ncol=2)  # in the band above 100% that the y-limits below leave free
 
     # right: overworld-only actions on the nether, between the no-action (0%) and all-action (100%) models
     rid = next(r.id for r in extra["rows"] if r.id not in (extra["panel"].zero, extra["panel"].full))
@@ -144,9 +144,9 @@ def plot(data: dict):
     bx.legend(handles=[Patch(facecolor="0.55", label="ours"),
                        Patch(facecolor="white", edgecolor="0.3", hatch=style.PAPER["hatch"], label="paper")],
               loc="upper center", ncol=2, handlelength=1.2)
-    for a in (ax, bx):  # room for 0–100% and the legend, and for whatever lies outside
+    for a, room in ((ax, 150), (bx, 128)):  # room for 0–100% and the legend, and for whatever lies outside
         bottom, top = a.get_ylim()
-        a.set_ylim(min(bottom, -5), max(top, 128))
+        a.set_ylim(min(bottom, -5), max(top, room))
     bx.grid(axis="x", visible=False)
     fig.tight_layout()
     p = next(iter(data["records"].values()))["protocol"]
