@@ -102,7 +102,8 @@ def test_hash_is_stable_and_sensitive():
 @pytest.mark.parametrize("section, field, old, new", [("agent", "reward_items", "relevant", "uniform"),
                                                       ("agent", "continuation_weight", "window", "step"),
                                                       ("agent", "extra_end_frac", 0.0, 0.5),
-                                                      ("imagine", "value_warmup", 0, 500)])
+                                                      ("imagine", "value_warmup", 0, 500),
+                                                      ("diamond", "calibration_windows", 64, 256)])
 def test_world_model_hashes_are_blind_to_agent_fields_that_changed_default(section, field, old, new):
     # Agent fields whose default moved (issue 20): tokenizer, dynamics and cascade results stored at the
     # old value stay current (a world-model hash equals the one at the old value), while agent runs and
