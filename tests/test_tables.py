@@ -222,6 +222,11 @@ def test_intervals_against_scipy_and_a_hand_computation():
     one = C.ratio_interval([100.0], [50.0])
     assert one.method == "one seed" and (one.lo, one.hi) == (0.0, math.inf) and one.ratio == pytest.approx(2.0)
     assert C.ratio_interval([100.0], [50.0], exact=True).hi == pytest.approx(2.0)
+    # equal values at every seed of both rows (equal event counts): no spread estimate, so no interval and
+    # no verdict, rather than a zero-width interval that decides (diamond, S = 2, session 16)
+    flat = C.ratio_interval([1.0, 1.0], [4.0, 4.0])
+    assert flat.method == "no seed spread" and (flat.lo, flat.hi) == (0.0, math.inf)
+    assert flat.ratio == pytest.approx(0.25) and C.decide("increase", flat.lo, flat.hi, 0.0) == C.INCONCLUSIVE
 
 
 def test_check_pairs_seeds_and_refuses_missing_rows():

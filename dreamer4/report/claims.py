@@ -55,7 +55,7 @@ class Interval:
     lo: float
     hi: float
     seeds: int  # S, the seeds both rows have
-    method: str  # "paired t", "Welch t", "exact" (paper numbers), "one seed"
+    method: str  # "paired t", "Welch t", "exact" (paper numbers), "one seed", "no seed spread"
     correlation: float | None = None  # of the rows' log values over seeds (S ≥ 3)
 
 
@@ -84,6 +84,9 @@ def ratio_interval(a: list[float], b: list[float], level: float = 0.95, exact: b
         dof = (va + vb) ** 2 / (va ** 2 / (S - 1) + vb ** 2 / (S - 1)) if se > 0 else S - 1
         half = t_quantile(q, dof) * se
         method = "Welch t"
+        if se == 0:  # every seed of both rows gave the same value (e.g. equal event counts): the seed
+            # spread is unestimated, not zero, so there is no interval (a zero-width one would decide)
+            return Interval(point, 0.0, math.inf, S, "no seed spread")
     return Interval(point, math.exp(mean_d - half), math.exp(mean_d + half), S, method, corr)
 
 
@@ -197,8 +200,9 @@ def describe(c: CheckResult) -> str:
     iv = c.interval
     if iv.method == "exact":
         return f"{k.metric} {k.row}/{k.vs} = ×{iv.ratio:.2f} (expect {c.expected()})"
-    if iv.method == "one seed":
-        return f"{k.metric} {k.row}/{k.vs} = ×{iv.ratio:.2f}, one seed: no interval (expect {c.expected()})"
+    if iv.method in ("one seed", "no seed spread"):
+        why = "one seed" if iv.method == "one seed" else f"S = {iv.seeds}, every seed equal"
+        return f"{k.metric} {k.row}/{k.vs} = ×{iv.ratio:.2f}, {why}: no interval (expect {c.expected()})"
     corr = f", r = {iv.correlation:+.2f}" if iv.correlation is not None else ""
     return (f"{k.metric} {k.row}/{k.vs} = ×{iv.ratio:.2f} [{iv.lo:.2f}, {iv.hi:.2f}] "
             f"({100 * k.level:.0f}% {iv.method}, S = {iv.seeds}{corr}; expect {c.expected()})")

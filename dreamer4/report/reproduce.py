@@ -58,7 +58,7 @@ def compare(spec_path: str | Path, profile: str, fresh_root: str | Path, committ
             else:
                 iv = C.ratio_interval(y, x) if x != y else C.ratio_interval(y, x, exact=True)
                 same = iv.lo <= 1.0 <= iv.hi
-                cell = f"×{iv.ratio:.2f}" + ("" if iv.method in ("exact", "one seed") else f" [{iv.lo:.2f}, {iv.hi:.2f}]")
+                cell = f"×{iv.ratio:.2f}" + ("" if iv.method in ("exact", "one seed", "no seed spread") else f" [{iv.lo:.2f}, {iv.hi:.2f}]")
                 if x == y:
                     cell += " (bit-identical)"
             if not same:
