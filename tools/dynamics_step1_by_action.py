@@ -1,8 +1,8 @@
 """Diagnostic (docs/dynamics.md "Quality"): step-1 PSNR of a dynamics run on 96 holdout windows, with the
 recorded vs a shuffled action, split by the recorded action (noop / move / other) and by whether the frame
 changed, beside copy-last-frame and the tokenizer's ceiling (its decoding of the true latent: the best any
-dynamics model can score, so model − ceiling is the dynamics' own error). Usage: .venv/bin/python tools/dynamics_step1_by_action.py RUN_DIR [key=value ...]
-(e.g. runs/small/dynamics sampling.steps=1). Folders default to the small profile's (data/small,
+dynamics model can score, so model − ceiling is the dynamics' own error).
+Usage: .venv/bin/python tools/dynamics_step1_by_action.py RUN_DIR [key=value ...] (e.g. runs/small/dynamics sampling.steps=1). Folders default to the small profile's (data/small,
 runs/small); the environment variables TOKENIZER, LATENTS, DATA and DOMAIN point it elsewhere (the golden
 model: TOKENIZER=runs/small/golden/tokenizer LATENTS=runs/small/golden/latents DATA=data/small-golden)."""
 import os

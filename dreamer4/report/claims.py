@@ -80,13 +80,12 @@ def ratio_interval(a: list[float], b: list[float], level: float = 0.95, exact: b
         method = "paired t"
     else:
         va, vb = statistics.variance(la) / S, statistics.variance(lb) / S
-        se = math.sqrt(va + vb)
-        dof = (va + vb) ** 2 / (va ** 2 / (S - 1) + vb ** 2 / (S - 1)) if se > 0 else S - 1
-        half = t_quantile(q, dof) * se
-        method = "Welch t"
-        if se == 0:  # every seed of both rows gave the same value (e.g. equal event counts): the seed
+        if va + vb == 0:  # every seed of both rows gave the same value (e.g. equal event counts): the seed
             # spread is unestimated, not zero, so there is no interval (a zero-width one would decide)
             return Interval(point, 0.0, math.inf, S, "no seed spread")
+        dof = (va + vb) ** 2 / (va ** 2 / (S - 1) + vb ** 2 / (S - 1))
+        half = t_quantile(q, dof) * math.sqrt(va + vb)
+        method = "Welch t"
     return Interval(point, math.exp(mean_d - half), math.exp(mean_d + half), S, method, corr)
 
 
