@@ -17,6 +17,8 @@
 #   (`agent.extra_end_frac: 0.5`), both from probes that moved the heads' calibration to within ×2.
 # v4 (sitting 16): calibration on 256 holdout windows (`diamond.calibration_windows`, was 64: 5 recorded
 #   rewards, too few to decide the ×2 goal); training and the played episodes are v3's.
+#   Sitting 17 added the A/B rows wm_bc_weighted / dreamer4_weighted and their claim (before they ran);
+#   the other rows and the protocol are unchanged, so the version stays.
 version: 4
 experiment: diamond
 description: >-
@@ -96,6 +98,16 @@ rows:
     name: Dreamer 4 (reward on mixture)
     kind: imagine
     from: wm_bc_mixture
+  # The whole mixture again, each item weighted by p_uniform / p_mixture of its window and task
+  # (`agent.reward_items: weighted`): the uniform half's expected loss with ~×8 its reward events.
+  - id: wm_bc_weighted
+    name: WM+BC (reward on weighted mixture)
+    kind: agent
+    overrides: {agent.reward_items: weighted}
+  - id: dreamer4_weighted
+    name: Dreamer 4 (reward on weighted mixture)
+    kind: imagine
+    from: wm_bc_weighted
 # Claims of §4.1 checked on our numbers, decided by dreamer4/report/claims.py from per-seed values: the
 # ratio better / worse with its 95% interval over the training seeds (paired t on logs when the rows
 # correlate, else Welch); `expect` and `tolerance` are the rule, fixed before the run. Per-seed values:
@@ -155,6 +167,14 @@ claims:
     kind: success
     better: dreamer4
     worse: dreamer4_mixture
+    milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
+    expect: increase
+    tolerance: 0.0
+  - id: reward_weighted_success
+    name: "A/B: reward head on the importance-weighted mixture beats the uniform half (Dreamer 4 success)"
+    kind: success
+    better: dreamer4_weighted
+    worse: dreamer4
     milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
     expect: increase
     tolerance: 0.0

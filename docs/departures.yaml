@@ -370,6 +370,21 @@ departures:
       success uniform / mixture ×0.90 [0.73, 1.11] (inconclusive).
     switch: [agent.reward_items]
 
+  - id: reward_weighted_items
+    what: >-
+      An A/B of the reward head's data: the paper's whole mixture, each item's loss weighted by
+      p_uniform / p_mixture of its window and task.
+    paper: >-
+      Reward modelling on the 50% uniform / 50% task-relevant mixture, unweighted (§4.1 "Data mixture").
+    ours: >-
+      `agent.reward_items: weighted` (rows wm_bc_weighted / dreamer4_weighted of ablations/diamond.yaml,
+      not the default): the relevant sampler's probability of each (window, task) is known in closed form
+      (`SequenceLoader.mixture_weight`, tested against the sampler's law and against the uniform sampler's
+      event rate), so the weighted loss has the uniform half's expectation — the data's reward rate —
+      while the head sees every relevant item's event. Measured A/B: docs/agent.md "Reward head on the
+      weighted mixture".
+    switch: [agent.reward_items]
+
   - id: value_warmup
     what: Before imagination training updates the policy, the value head alone is fit by TD on the BC prior's rollouts.
     paper: >-

@@ -309,8 +309,12 @@ class AgentConfig:
     # docs/departures.md `reward_uniform_items`), "all" (paper §4.1 "Data mixture": the 50/50 mixture, whose
     # relevant half holds one task event per window and so teaches the head ×8 the data's reward rate at
     # small: imagined reward ×6 of the data's, ×0.5 with "uniform"; docs/agent.md, sitting 12) or
-    # "relevant" (the relevant half only). Needs uniform items (relevant_frac < 1) unless "relevant".
-    reward_items: Literal["uniform", "all", "relevant"] = "uniform"
+    # "relevant" (the relevant half only), or "weighted" (the whole mixture, each item weighted by
+    # p_uniform / p_mixture of its window and task, `SequenceLoader.mixture_weight`: the uniform half's
+    # expected loss, so the data's reward rate, with every relevant item's reward event seen — a
+    # departure, docs/departures.md `reward_weighted_items`). Needs uniform items (relevant_frac < 1)
+    # unless "relevant".
+    reward_items: Literal["uniform", "all", "relevant", "weighted"] = "uniform"
     # Reward per health point gained or lost (the loader's `health_change`) added to the task reward the
     # reward head learns, and so to imagination's rewards: Crafter's own reward uses 0.1. 0: the paper's
     # sparse task reward only. A departure where non-zero (docs/departures.md `health_reward`).
@@ -369,8 +373,8 @@ class AgentConfig:
                 raise ConfigError(f"agent.{key}={getattr(self, key)} must be ≥ 1")
         if not 0.0 <= self.extra_end_frac <= 1.0:
             raise ConfigError(f"agent.extra_end_frac={self.extra_end_frac} must lie in [0, 1]")
-        if self.reward_items == "uniform" and self.relevant_frac >= 1.0:
-            raise ConfigError(f"agent.reward_items='uniform' trains the reward head on the uniform items, but "
+        if self.reward_items in ("uniform", "weighted") and self.relevant_frac >= 1.0:
+            raise ConfigError(f"agent.reward_items={self.reward_items!r} needs the uniform items' rates, but "
                               f"agent.relevant_frac={self.relevant_frac} leaves none; set agent.reward_items=all")
         if self.extra_source != "none" and not self.continuation:
             raise ConfigError(f"agent.extra_source={self.extra_source!r} feeds only the continuation head; "

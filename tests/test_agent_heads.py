@@ -371,10 +371,11 @@ def _routing_batch(cfg, seed=0):
             "relevant": torch.tensor([True, False, False, False, False]),
             "single_image": torch.tensor([False, False, True, False, False]),
             "extra": torch.tensor([False, False, False, True, True]),
-            "coverage": torch.randint(1, T + 1, (B, T), generator=g)}  # windows covering each frame (≤ T)
+            "coverage": torch.randint(1, T + 1, (B, T), generator=g),  # windows covering each frame (≤ T)
+            "mixture_weight": torch.tensor([0.2, 2.0, 0.0, 1.0, 1.0])}  # p_uniform / p_mixture (0: never drawn)
 
 
-@pytest.mark.parametrize("reward_items", ["all", "relevant", "uniform"])
+@pytest.mark.parametrize("reward_items", ["all", "relevant", "uniform", "weighted"])
 def test_mixture_routing_which_items_each_loss_sees(reward_items):
     """Paper §4.1 "Data mixture": BC on the relevant half, dynamics on the uniform half, reward on the
     mixture (`all`; `relevant` and `uniform` the A/Bs); the extra source feeds only the continuation head. Checked
@@ -387,7 +388,8 @@ def test_mixture_routing_which_items_each_loss_sees(reward_items):
     assert items["bc"] == [True, False, False, False, False]
     assert items["dynamics"] == [False, True, True, False, False]
     assert items["reward"] == {"all": [True, True, False, False, False], "relevant": [True, False, False, False, False],
-                               "uniform": [False, True, False, False, False]}[reward_items]
+                               "uniform": [False, True, False, False, False],
+                               "weighted": [True, True, False, False, False]}[reward_items]
     assert items["continuation"] == [True, True, False, True, True]
 
     model = model_for(cfg)

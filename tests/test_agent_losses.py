@@ -81,6 +81,18 @@ def test_mtp_nll_masked_mean():
     assert float(L.mtp_nll(logp, torch.zeros_like(mask))) == 0.0
 
 
+def test_mtp_nll_weighted_mean_by_hand():
+    """`reward_items: weighted`: per-item weights, masked entries never read (an infinite weight there is harmless)."""
+    logp = torch.tensor([[[-1.0, -2.0]], [[-3.0, -4.0]]])  # (B=2, T=1, L=2)
+    mask = torch.tensor([[[True, False]], [[True, True]]])
+    weight = torch.tensor([0.5, 2.0])[:, None, None]
+    torch.testing.assert_close(L.mtp_nll(logp, mask, weight), torch.tensor((0.5 * 1 + 2 * 3 + 2 * 4) / (0.5 + 2 + 2)))
+    torch.testing.assert_close(L.mtp_nll(logp, mask, torch.ones(2, 1, 1)), L.mtp_nll(logp, mask))
+    inf_where_masked = torch.tensor([[[1.0, float("inf")]], [[1.0, 1.0]]])
+    torch.testing.assert_close(L.mtp_nll(logp, mask, inf_where_masked), torch.tensor(8 / 3))
+    assert float(L.mtp_nll(logp, torch.zeros_like(mask), weight)) == 0.0
+
+
 def test_lambda_returns_by_hand():
     g, lam = 0.9, 0.5
     r = torch.tensor([[9.0, 1.0, 2.0, 3.0]])  # r[0] is never used

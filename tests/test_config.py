@@ -128,6 +128,8 @@ def test_a_uniform_reward_head_without_uniform_items_is_a_one_line_error():
     load_config("smoke", overrides=["agent.relevant_frac=1.0", "agent.reward_items=all"])  # BC from scratch
     with pytest.raises(ConfigError, match=r"agent.reward_items='uniform'.*agent.relevant_frac=1.0 leaves none"):
         load_config("smoke", overrides=["agent.relevant_frac=1.0"])
+    with pytest.raises(ConfigError, match=r"agent.reward_items='weighted'.*agent.relevant_frac=1.0 leaves none"):
+        load_config("smoke", overrides=["agent.relevant_frac=1.0", "agent.reward_items=weighted"])
 
 
 def test_an_agent_run_folder_refuses_another_reward_mixture(tmp_path):

@@ -281,6 +281,75 @@ def test_relevant_occurrences_uniform(ds):
         within(c / n, p, n)
 
 
+def _relevant_prob_by_hand(loader, T):
+    """P(relevant sampler draws (global start s, task k)) from the episode specs alone: an occurrence
+    (frame n, task k) uniform among those with a window of T frames holding frames n-1 and n, then the
+    window uniform among those."""
+    occ = []  # (global starts of its windows, task)
+    for e, info in enumerate(loader.episodes):
+        length, events = episode_spec(info.seed)
+        frames = length + 1
+        for n, name in events:
+            starts = [s for s in range(frames - T + 1) if s <= n - 1 and n <= s + T - 1]
+            if starts and name in loader.tasks:
+                occ.append(([int(loader.ep_start[e]) + s for s in starts], loader.tasks.index(name)))
+    p = np.zeros((int(loader.ep_start[-1]), len(loader.tasks)))
+    for starts, k in occ:
+        for s in starts:
+            p[s, k] += 1 / (len(occ) * len(starts))
+    return p
+
+
+def test_relevant_prob_is_the_relevant_samplers_law(ds):
+    """`relevant_prob` against the sampler's definition computed by hand from the episodes, at every
+    (window start, task), and against the sampler itself (draw frequencies)."""
+    loader = SequenceLoader(ds, cfg(batch_size=64, relevant_frac=1.0))
+    T = 6
+    exact = _relevant_prob_by_hand(loader, T)
+    starts, tasks = np.meshgrid(np.arange(exact.shape[0]), np.arange(exact.shape[1]), indexing="ij")
+    got = loader.windows(T).relevant_prob(starts.ravel(), tasks.ravel()).reshape(exact.shape)
+    np.testing.assert_allclose(got, exact, atol=1e-12)
+    assert abs(exact.sum() - 1) < 1e-9
+    counts = np.zeros_like(exact)
+    for i in range(200):
+        b = loader.batch(i)
+        g = loader.ep_start[b["episode"].numpy()] + b["start"].numpy()
+        np.add.at(counts, (g, b["task"].numpy()), 1)
+    n = counts.sum()
+    hot = exact > 0.02  # cells drawn often enough for a binomial check
+    for c, q in zip(counts[hot], exact[hot]):
+        within(c / n, q, n)
+    assert counts[exact == 0].sum() == 0
+
+
+def test_mixture_weight_gives_the_uniform_samplers_event_rate(ds):
+    """`reward_items: weighted`: the weighted mean of an item's task-event indicator over the mixture's
+    temporal items is the rate under uniform windows with a uniform task (computed by enumeration),
+    while the unweighted mixture overstates it several-fold."""
+    T, B = 6, 16
+    loader = SequenceLoader(ds, cfg(batch_size=B, seq_len=T, relevant_frac=0.5, single_image_frac=0.25))
+    w_ = loader.windows(T)
+    uniform = []  # the task-event indicator of every (window, task), each equally likely under the uniform sampler
+    for e in range(len(loader.episodes)):
+        for s in range(int(loader.ep_frames[e]) - T + 1):
+            ev = loader.events[int(loader.ep_start[e]) + s + 1: int(loader.ep_start[e]) + s + T]  # transitions 1..T-1
+            uniform += [bool(ev[:, loader._task_cols[k]].any()) for k in range(len(loader.tasks))]
+    assert len(uniform) == w_.total * len(loader.tasks)
+    target = float(np.mean(uniform))
+    num = den = plain = items = 0.0
+    for i in range(1500):
+        b = loader.batch(i)
+        keep = ~b["single_image"].numpy()
+        hit = b["task_reward"][:, 1:].sum(1).numpy()[keep] > 0
+        w = b["mixture_weight"].double().numpy()[keep]
+        assert (w > 0).all() and b["mixture_weight"].dtype == torch.float32
+        num, den, plain, items = num + (w * hit).sum(), den + w.sum(), plain + hit.sum(), items + keep.sum()
+    assert abs(num / den / target - 1) < 0.1, (num / den, target)
+    assert plain / items > 3 * target  # what `reward_items: all` teaches
+    # no relevant items: every weight is 1 (the uniform sampler is its own mixture)
+    assert (SequenceLoader(ds, cfg(relevant_frac=0.0)).batch(0)["mixture_weight"] == 1).all()
+
+
 def test_single_image_share(ds):
     loader = SequenceLoader(ds, cfg(batch_size=16, relevant_frac=0.25, single_image_frac=0.3))
     flagged, uniform = 0, 0

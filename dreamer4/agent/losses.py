@@ -124,10 +124,14 @@ def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
-def mtp_nll(log_prob: Tensor, mask: Tensor) -> Tensor:
-    """BC / reward term of `eq:bcrm`: −ln p of the MTP targets, mean over the valid (B, T, L)."""
+def mtp_nll(log_prob: Tensor, mask: Tensor, weight: Tensor | None = None) -> Tensor:
+    """BC / reward term of `eq:bcrm`: −ln p of the MTP targets, mean over the valid (B, T, L); with
+    `weight` (broadcastable to them, ≥ 0) the weighted mean over the valid ones (0 when none weigh)."""
     assert log_prob.shape == mask.shape, f"log_prob {tuple(log_prob.shape)} vs mask {tuple(mask.shape)}"
-    return masked_mean(-log_prob.float(), mask)
+    if weight is None:
+        return masked_mean(-log_prob.float(), mask)
+    w = torch.where(mask.bool(), weight.float().expand_as(log_prob), 0.0)  # masked entries never read
+    return (-log_prob.float() * w).sum() / w.sum().clamp_min(1e-12)
 
 
 # --------------------------------------------------------------------------- distributions

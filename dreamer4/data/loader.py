@@ -34,6 +34,9 @@ Batch dict (torch tensors; `action` is a dict of them for a multi-component acti
                                    attention across time); only uniform items are flagged
     episode       (B,) int64       index into `loader.episodes`
     start         (B,) int64       first frame of the window within its episode
+    coverage      (B, T)           each frame's inclusion rate under the window sampler (`coverage`)
+    mixture_weight (B,) float32    p_uniform / p_mixture of the item (`mixture_weight`): weights a loss
+                                   on the relevant/uniform mixture back to the uniform sampler's rates
 
 Choices (see docs/data.md):
 - Uniform items: windows of T frames uniform over all valid windows of all episodes (a window
@@ -128,6 +131,15 @@ class _Windows:
         hi = np.minimum(n - 1, starts[ep] + frames[ep] - T)
         keep = hi >= lo
         self.rel_lo, self.rel_count, self.rel_task = lo[keep], (hi - lo + 1)[keep], k[keep]
+        # Per task: the intervals [lo, lo + count) of its occurrences sorted by each end, with running
+        # sums of 1 / count, so `relevant_prob` is two binary searches per item.
+        self._rel_by_task = {}
+        for task in np.unique(self.rel_task):
+            lo_k, hi_k = self.rel_lo[self.rel_task == task], (self.rel_lo + self.rel_count)[self.rel_task == task]
+            inv = 1.0 / self.rel_count[self.rel_task == task]
+            by_lo, by_hi = np.argsort(lo_k, kind="stable"), np.argsort(hi_k, kind="stable")
+            self._rel_by_task[int(task)] = (lo_k[by_lo], np.concatenate([[0.0], np.cumsum(inv[by_lo])]),
+                                            hi_k[by_hi], np.concatenate([[0.0], np.cumsum(inv[by_hi])]))
 
     def uniform(self, rng: np.random.Generator, n: int) -> np.ndarray:
         u = rng.integers(self.total, size=n)
@@ -142,6 +154,16 @@ class _Windows:
     def relevant(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         j = rng.integers(len(self.rel_lo), size=n)
         return self.rel_lo[j] + rng.integers(self.rel_count[j]), self.rel_task[j]
+
+    def relevant_prob(self, start: np.ndarray, task: np.ndarray) -> np.ndarray:
+        """P(`relevant` draws the window at global frame `start` with `task`), per item:
+        (1 / J) Σ_j [task_j = task, lo_j ≤ start < lo_j + count_j] / count_j over its J occurrences."""
+        out = np.zeros(len(start))
+        for task_id, (lo, cum_lo, hi, cum_hi) in self._rel_by_task.items():
+            sel = task == task_id
+            s = start[sel]  # Σ over intervals begun at or before s, minus those ended at or before s
+            out[sel] = cum_lo[np.searchsorted(lo, s, side="right")] - cum_hi[np.searchsorted(hi, s, side="right")]
+        return np.maximum(out, 0.0) / max(len(self.rel_lo), 1)  # max: float round-off of the differences
 
 
 class SequenceLoader:
@@ -334,6 +356,7 @@ class SequenceLoader:
             "episode": episode.astype(np.int64),
             "start": s["start"] - self.ep_start[episode],
             "coverage": self.coverage(s["start"], T),
+            "mixture_weight": self.mixture_weight(s["start"], s["task"], T).astype(np.float32),
         }
         return {k: to_torch(v, self.device) for k, v in out.items()}
 
@@ -351,6 +374,23 @@ class SequenceLoader:
         if rho == 0:
             return cov
         return (1 - rho) * cov + rho * self.windows(T).ends_per_window * (i >= n - T)
+
+    def mixture_weight(self, start: np.ndarray, task: np.ndarray, T: int) -> np.ndarray:
+        """(B,) importance weight p_uniform / p_mixture of each (window, task) item: the sampler draws the
+        temporal items (all but single images) from a mixture of the relevant sampler (share f′) and uniform
+        windows with a uniform task, so a loss weighted by this has the uniform sampler's expectation —
+        the data's event rate — while seeing every relevant item (`agent.reward_items: weighted`). With
+        f = `relevant_frac` and σ = `single_image_frac`, f′ = f / (f + (1 − f)(1 − σ)). 1 without
+        relevant items or tasks."""
+        c = self.cfg
+        if c.relevant_frac <= 0 or not self.tasks:
+            return np.ones(len(start))
+        w = self.windows(T)
+        f = c.relevant_frac / (c.relevant_frac + (1 - c.relevant_frac) * (1 - c.single_image_frac))
+        p_uniform = 1.0 / (w.total * len(self.tasks))
+        p_mixture = f * w.relevant_prob(start, task) + (1 - f) * p_uniform
+        # 0 where the mixture never draws the item (single images when f′ = 1): no loss reads them
+        return np.divide(p_uniform, p_mixture, out=np.zeros(len(start)), where=p_mixture > 0)
 
     def iterate(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
         """Batches `start, start+1, …` (resume a run at its step: `iterate(step)`)."""

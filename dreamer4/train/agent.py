@@ -256,14 +256,16 @@ def loss_items(batch: dict, cfg: Config, device: torch.device | str = "cpu") -> 
     """Which items (B,) each Phase 2 loss sees — paper §4.1 "Data mixture": BC only on the relevant
     half, the dynamics loss only on the uniform half, reward modelling on the mixture
     (`agent.reward_items: all`); ours by default on the uniform half (`uniform`: the data's reward rate;
-    docs/departures.md `reward_uniform_items`), `relevant` an A/B. The extra source (`batch["extra"]`) feeds the
+    docs/departures.md `reward_uniform_items`); `weighted` the whole mixture, importance-weighted to the
+    uniform sampler's rates (`loader.mixture_weight`, in `agent_terms`), and `relevant` are A/Bs. The extra source (`batch["extra"]`) feeds the
     continuation head only. Single images (no temporal context) train only the dynamics loss."""
     B = batch["relevant"].shape[0]
     relevant = batch["relevant"].to(device).bool()
     single = batch["single_image"].to(device).bool()
     extra = batch["extra"].to(device).bool() if "extra" in batch else torch.zeros(B, dtype=torch.bool, device=device)
     main = ~extra
-    reward = {"relevant": relevant, "all": ~single, "uniform": ~relevant & ~single}[cfg.agent.reward_items]
+    reward = {"relevant": relevant, "all": ~single, "weighted": ~single,
+              "uniform": ~relevant & ~single}[cfg.agent.reward_items]
     return {"bc": relevant & main,
             "reward": reward & main,
             "dynamics": ~relevant & main,
@@ -295,7 +297,10 @@ def agent_terms(model: AgentModel, h: torch.Tensor, batch: dict, cfg: Config) ->
     r_targets, r_mask = L.mtp_targets(reward, heads.reward.distances)
     r_mask = r_mask & items["reward"][:, None, None]
     r_logits = heads.reward(h)  # (B, T, L, K)
-    reward_term = L.mtp_nll(-L.twohot_nll(r_logits, r_targets, heads.bins), r_mask)
+    r_weight = None
+    if cfg.agent.reward_items == "weighted":  # the mixture, weighted back to the uniform sampler's rates
+        r_weight = batch["mixture_weight"].to(h.device).float()[:, None, None]
+    reward_term = L.mtp_nll(-L.twohot_nll(r_logits, r_targets, heads.bins), r_mask, r_weight)
     terms = {"bc": bc, "reward": reward_term}
 
     metrics = {"bc_items": mask[:, :, 0].any(1).float().sum(), "reward_items": r_mask[:, :, 0].any(1).float().sum()}
