@@ -272,6 +272,12 @@ def test_seed_aggregate_and_claims_by_hand():
     # survival and Crafter score kinds read episode lengths and achievements
     surv = R.check_claim(dict(claim, kind="survival", milestones=[]), seeds, 0.005)
     assert surv["per_seed"]["g"] == {"0": 100.0, "1": 100.0, "2": 100.0}
+    # a seed only one row has yet (a run in progress) is left out — for speed it need not reach the
+    # shared milestones (sitting 17: a fourth seed of g that never reached crafting_table crashed the report)
+    ahead = {"g": {**better, 3: _seed_record("g", 3, eps(0))}, "b": worse}
+    speed3 = R.check_claim(dict(claim, kind="speed", expect="decrease", milestones=["crafting_table"]), ahead, 0.005)
+    assert speed3["shared"] == ["crafting_table"] and set(speed3["per_seed"]["g"]) == {"0", "1", "2"}
+    assert R.check_claim(claim, ahead, 0.005)["per_seed"] == out["per_seed"]
 
 
 def test_evaluation_worlds_must_be_unseen(tmp_path):

@@ -384,21 +384,23 @@ def _reached(episodes: list[dict], m: str, min_success: float) -> list[int] | No
 
 
 def claim_values(claim: dict, seeds: dict[str, dict[int, dict]], min_success: float) -> tuple[dict, dict]:
-    """Per-seed values of a claim's kind for its two rows → ({row: {seed: {claim id: value}}}, info)."""
+    """Per-seed values of a claim's kind for its two rows, at the training seeds both rows have →
+    ({row: {seed: {claim id: value}}}, info). (A seed one row has alone pairs with nothing; for speed it
+    also need not reach the shared milestones.)"""
     kind, rows = claim["kind"], (claim["better"], claim["worse"])
     have = {r: seeds.get(r) or {} for r in rows}
+    common = sorted(set(have[rows[0]]) & set(have[rows[1]]))
     info: dict = {}
     out: dict = {}
     if kind == "speed":  # milestones both rows reach often enough at every seed they both have
-        common = sorted(set(have[rows[0]]) & set(have[rows[1]]))
         shared = [m for m in claim["milestones"]
                   if common and all(_reached(have[r][s]["episodes_detail"], m, min_success) for r in rows for s in common)]
         info["shared"] = shared
         if not shared:
             return {}, info
     for r in rows:
-        for s, rec in have[r].items():
-            eps = rec["episodes_detail"]
+        for s in common:
+            eps = have[r][s]["episodes_detail"]
             if kind == "success":
                 v = _fraction(eps, claim["milestones"])
             elif kind == "speed":
