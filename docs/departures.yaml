@@ -367,7 +367,10 @@ departures:
       0.19 → 0.006 per step (data 0.004). The paper's mixture (`all`) is the A/B row of
       ablations/diamond.yaml; BC from scratch (relevant items only) keeps `all`. Spec v3, S = 3: Dreamer 4's
       imagined reward ×0.50 / ×2.0 / ×0.75 of the data's (the mixture's row: 0.20–0.35 per step, ×50–90);
-      success uniform / mixture ×0.90 [0.73, 1.11] (inconclusive).
+      success uniform / mixture ×0.90 [0.73, 1.11] (inconclusive). Spec v4 (256 calibration windows, 37
+      recorded rewards), S = 3: the uniform half under-predicts teacher-forced (×0.24 / ×0.63 / ×0.33), the
+      mixture over-predicts (×1.47 / ×2.84 / ×3.06); Dreamer 4 imagined ×0.31 / ×1.09 / ×0.35 (mixture ×3.7–5.9).
+      The importance-weighted mixture (`reward_weighted_items`) is the calibrated one teacher-forced.
     switch: [agent.reward_items]
 
   - id: reward_weighted_items
@@ -381,8 +384,11 @@ departures:
       not the default): the relevant sampler's probability of each (window, task) is known in closed form
       (`SequenceLoader.mixture_weight`, tested against the sampler's law and against the uniform sampler's
       event rate), so the weighted loss has the uniform half's expectation — the data's reward rate —
-      while the head sees every relevant item's event. Measured A/B: docs/agent.md "Reward head on the
-      weighted mixture".
+      while the head sees every relevant item's event. Spec v4, S = 3 (docs/agent.md, session 17): teacher-
+      forced reward ×1.18 / ×1.82 / ×1.19 of the data's (uniform half ×0.24 / ×0.63 / ×0.33, mixture ×1.47 /
+      ×2.84 / ×3.06), but Dreamer 4's imagined reward ×3.47 / ×4.64 / ×1.78 (uniform ×0.31 / ×1.09 / ×0.35):
+      RL exploits the head off the data; success weighted / uniform ×1.08 [0.91, 1.29] (inconclusive). Not
+      the default.
     switch: [agent.reward_items]
 
   - id: value_warmup

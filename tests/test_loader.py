@@ -345,7 +345,7 @@ def test_mixture_weight_gives_the_uniform_samplers_event_rate(ds):
         assert (w > 0).all() and b["mixture_weight"].dtype == torch.float32
         num, den, plain, items = num + (w * hit).sum(), den + w.sum(), plain + hit.sum(), items + keep.sum()
     assert abs(num / den / target - 1) < 0.1, (num / den, target)
-    assert plain / items > 3 * target  # what `reward_items: all` teaches
+    assert plain / items > 10 * target  # what `reward_items: all` teaches (×28 on these episodes)
     # no relevant items: every weight is 1 (the uniform sampler is its own mixture)
     assert (SequenceLoader(ds, cfg(relevant_frac=0.0)).batch(0)["mixture_weight"] == 1).all()
 
