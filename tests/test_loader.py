@@ -90,6 +90,7 @@ def test_keys_shapes_dtypes(ds):
         "task_reward": ((B, T), torch.float32), "relevant": ((B,), torch.bool),
         "single_image": ((B,), torch.bool), "episode": ((B,), torch.int64), "start": ((B,), torch.int64),
         "coverage": ((B, T), torch.int64), "health_change": ((B, T), torch.float32),
+        "mixture_weight": ((B,), torch.float32),
     }
     assert set(b) == set(expect) and loader.action_space.name == "crafter"  # one integer action
     for k, (shape, dtype) in expect.items():
