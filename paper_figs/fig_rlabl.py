@@ -3,7 +3,8 @@
 Input: `results/diamond/<profile>/` (`make table-diamond`), rows BC, WM+BC and Dreamer 4 (the
 task-conditioned agents, as the paper's figure: BC from scratch, BC on the world model, and
 imagination training on top), then our A/B rows where they were run (Dreamer 4 with c_t = 1, and
-with the reward head on the paper's whole mixture, unweighted and importance-weighted). Output: `<out>/<profile>/fig_rlabl.{png,pdf}`.
+with the reward head on the paper's whole mixture, unweighted and importance-weighted). Output:
+`<out>/<profile>/fig_rlabl.{png,pdf}`.
 
 Top row: success rate (%), the mean over training seeds with its 95% t-interval (a single evaluation:
 Wilson). Bottom row: env steps to the milestone, mean ± standard error over the successful episodes
@@ -27,7 +28,8 @@ from paper_figs import common, style
 from paper_figs.fig_rl import interval_note, protocol_note
 
 ROWS = ("bc", "wm_bc", "dreamer4")
-AB_ROWS = {"dreamer4_nocont": "//", "dreamer4_mixture": "..", "dreamer4_weighted": "xx"}  # drawn when present: Dreamer 4's colour, hatched
+# drawn when present: Dreamer 4's colour, hatched
+AB_ROWS = {"dreamer4_nocont": "//", "dreamer4_mixture": "..", "dreamer4_weighted": "xx"}
 MILESTONES = ("crafting_table", "wooden_pickaxe", "stone_pickaxe", "iron_pickaxe")
 
 

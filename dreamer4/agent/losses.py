@@ -124,14 +124,20 @@ def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
+def weighted_masked_mean(x: Tensor, mask: Tensor, weight: Tensor) -> Tensor:
+    """Σ w·x / Σ w over the True entries of mask, `weight` (≥ 0) broadcast to x; entries outside the
+    mask are never read (an infinite weight there is harmless); 0 when nothing weighs."""
+    w = torch.where(mask.bool(), weight.float().expand_as(x), 0.0)
+    return (x * w).sum() / w.sum().clamp_min(1e-12)
+
+
 def mtp_nll(log_prob: Tensor, mask: Tensor, weight: Tensor | None = None) -> Tensor:
     """BC / reward term of `eq:bcrm`: −ln p of the MTP targets, mean over the valid (B, T, L); with
     `weight` (broadcastable to them, ≥ 0) the weighted mean over the valid ones (0 when none weigh)."""
     assert log_prob.shape == mask.shape, f"log_prob {tuple(log_prob.shape)} vs mask {tuple(mask.shape)}"
     if weight is None:
         return masked_mean(-log_prob.float(), mask)
-    w = torch.where(mask.bool(), weight.float().expand_as(log_prob), 0.0)  # masked entries never read
-    return (-log_prob.float() * w).sum() / w.sum().clamp_min(1e-12)
+    return weighted_masked_mean(-log_prob.float(), mask, weight)
 
 
 # --------------------------------------------------------------------------- distributions
@@ -202,8 +208,7 @@ def continuation_nll(logits: Tensor, terminal: Tensor, mask: Tensor, weight: Ten
     nll = F.binary_cross_entropy_with_logits(logits.float(), 1.0 - terminal.float(), reduction="none")
     if weight is None:
         return masked_mean(nll, mask.bool())
-    w = weight.float() * mask.float()
-    return (nll * w).sum() / w.sum().clamp_min(1e-12)
+    return weighted_masked_mean(nll, mask, weight)
 
 
 def predicted_ends(cont_prob: Tensor, threshold: float = 0.5) -> tuple[Tensor, Tensor]:

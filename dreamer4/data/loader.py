@@ -135,8 +135,8 @@ class _Windows:
         # sums of 1 / count, so `relevant_prob` is two binary searches per item.
         self._rel_by_task = {}
         for task in np.unique(self.rel_task):
-            lo_k, hi_k = self.rel_lo[self.rel_task == task], (self.rel_lo + self.rel_count)[self.rel_task == task]
-            inv = 1.0 / self.rel_count[self.rel_task == task]
+            sel = self.rel_task == task
+            lo_k, hi_k, inv = self.rel_lo[sel], self.rel_lo[sel] + self.rel_count[sel], 1.0 / self.rel_count[sel]
             by_lo, by_hi = np.argsort(lo_k, kind="stable"), np.argsort(hi_k, kind="stable")
             self._rel_by_task[int(task)] = (lo_k[by_lo], np.concatenate([[0.0], np.cumsum(inv[by_lo])]),
                                             hi_k[by_hi], np.concatenate([[0.0], np.cumsum(inv[by_hi])]))

@@ -257,8 +257,9 @@ def loss_items(batch: dict, cfg: Config, device: torch.device | str = "cpu") -> 
     half, the dynamics loss only on the uniform half, reward modelling on the mixture
     (`agent.reward_items: all`); ours by default on the uniform half (`uniform`: the data's reward rate;
     docs/departures.md `reward_uniform_items`); `weighted` the whole mixture, importance-weighted to the
-    uniform sampler's rates (`loader.mixture_weight`, in `agent_terms`), and `relevant` are A/Bs. The extra source (`batch["extra"]`) feeds the
-    continuation head only. Single images (no temporal context) train only the dynamics loss."""
+    uniform sampler's rates (`loader.mixture_weight`, in `agent_terms`), and `relevant` are A/Bs. The extra
+    source (`batch["extra"]`) feeds the continuation head only. Single images (no temporal context) train
+    only the dynamics loss."""
     B = batch["relevant"].shape[0]
     relevant = batch["relevant"].to(device).bool()
     single = batch["single_image"].to(device).bool()
