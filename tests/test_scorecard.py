@@ -83,3 +83,22 @@ def test_actgen_verdicts_are_read_from_the_claims_file(tmp_path):
     for rid in ("actions_0h", "actions_100h", "actions_1000h", "overworld_only"):
         (results / "actgen" / "smoke" / f"{rid}.json").unlink()
     assert "Not current (no result): run `make table-actgen PROFILE=smoke`" in scorecard.render("smoke", results)
+
+
+def test_provenance_names_every_seed_files_commit(tmp_path):
+    """A diamond row file carries its first seed's provenance only; the scorecard reads each seed file, so
+    seeds run at other commits show (this read "?" while it looked for cascade records' `code_version`)."""
+    from dreamer4.io import atomic_write_json
+
+    def prov(commit, dirty=False):
+        return {"provenance": {"git_commit": commit, "git_dirty": dirty, "machine": {"cpu": "CPU X"},
+                               "precision": {"resolved": "fp32"}}}
+
+    row = {"seeds": [0, 1, 2], **prov("a" * 40)}
+    atomic_write_json(tmp_path / "seed0.json", prov("a" * 40))
+    atomic_write_json(tmp_path / "seed1.json", prov("b" * 40, dirty=True))
+    records = scorecard.seed_records(tmp_path, row)  # seed 2's file is missing: skipped
+    assert scorecard._provenance(records) == "aaaaaaaaaa, bbbbbbbbbb+dirty · CPU X · fp32"
+    assert scorecard.seed_records(tmp_path / "none", row) == [row]
+    cascade = {"code_version": {"git_commit": "c" * 40, "git_dirty": False}, "provenance": prov("d" * 40)["provenance"]}
+    assert scorecard._provenance([cascade]).startswith("cccccccccc ·")

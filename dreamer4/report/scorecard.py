@@ -35,12 +35,21 @@ CASCADE_SPECS = (("ablations/cascade.yaml", "make table-ablations"),
 def _provenance(records: Iterable[dict]) -> str:
     commits, cpus, precisions = set(), set(), set()
     for r in records:
-        code = r.get("code_version") or {}
+        code = r.get("code_version") or r.get("provenance") or {}  # cascade records / diamond and actgen files
         commits.add(str(code.get("git_commit") or "?")[:10] + ("+dirty" if code.get("git_dirty") else ""))
         prov = r.get("provenance") or {}
         cpus.add(str((prov.get("machine") or {}).get("cpu", "?")))
         precisions.add(str((prov.get("precision") or {}).get("resolved", "?")))
     return f"{', '.join(sorted(commits))} · {'; '.join(sorted(cpus))} · {', '.join(sorted(precisions))}"
+
+
+def seed_records(folder: Path, row_record: dict) -> list[dict]:
+    """The seed files (`folder`/seed<S>.json) of a row file over seeds, which carries only its first
+    seed's provenance while each seed may have run at another commit; the row file where none is readable."""
+    from dreamer4.experiments.results import read_result
+
+    found = [read_result(folder / f"seed{s}.json") for s in row_record.get("seeds") or []]
+    return [r for r in found if r] or [row_record]
 
 
 def _cascade_lines(spec_path: str, make: str, profile: str, results: Path) -> list[str]:
@@ -158,7 +167,7 @@ def _diamond_lines(profile: str, results: Path) -> list[str]:
         if rec is None or config_sections(rec.get("config", {}), secs) != config_sections(cfg, secs):
             stale.append(row.id)
         elif rec:
-            records.append(rec)
+            records += seed_records(results / "diamond" / profile / row.id, rec)
     if stale or data.get("spec_version") != spec.version:
         return lines + [f"Not current (rows {', '.join(stale) or '—'}; spec v{data.get('spec_version')} vs "
                         f"v{spec.version}): run `make table-diamond PROFILE={profile}`; the last table is not "
