@@ -6,12 +6,13 @@
 #
 # Stages, each a dotted-override list applied to `profile` (+ `base`, + `seed=S` for the dynamics):
 #   data       both domains into one folder (play switches domains; the overworld is the cascade's data)
-#   tokenizer  one tokenizer on both domains, shared by every dynamics seed
+#   tokenizer  one tokenizer on both domains, shared by every dynamics seed; 8,000 steps (v3): its holdout
+#              ceiling rose 32.4 → 38.2 dB and every gain over copy with it (docs/dynamics.md, recipe v3)
 #   pretrain   diffusion forcing (no teacher passes: ≈ 1.6× the steps of shortcut forcing per FLOP),
 #              with the context skip — the recipe that beat copy-last-frame in 4 of 4 seeds (session 5)
 #   finetune   shortcut forcing from the pretrained weights, so that K = 4 samples work
 #   eval       per domain, sampled at the play settings and as a mean prediction
-version: 2
+version: 3
 profile: small
 base:
   - data_dir=data/{profile}-golden
@@ -19,7 +20,7 @@ base:
   - dynamics.context_skip=true
   - train.threads=1
 domains: [overworld, nether]
-tokenizer: [train.steps=2000]
+tokenizer: [train.steps=8000]
 pretrain: [objective.shortcut=false, train.steps=10000, train.compile=true, train.threads=2]
 finetune: [objective.shortcut=true, train.steps=1000, train.threads=2]
 # What play uses (K = 4 at the profile's context signal) and the MSE-optimal one-pass continuation.
