@@ -83,7 +83,7 @@ dynamics-vs-copy: install
 # one tokenizer, then dynamics seed 0 (diffusion-forcing pretraining, shortcut finetuning), scored per
 # domain → results/dynamics/$(PROFILE)/golden/seed0/, exported with its cards to checkpoints/$(PROFILE)/.
 # Resumable. `make golden-seeds` trains and scores the recipe's other seeds on the same tokenizer, then the
-# no-action control of seed 0 (results/dynamics/$(PROFILE)/golden/seed0-no_actions/; ≈ 1.5 h per model on AVX2, ≈ 28 min on AVX-512 BF16).
+# no-action control of seed 0 (results/dynamics/$(PROFILE)/golden/seed0-no_actions/; ≈ 1.5 h per model on AVX2, ≈ 40 min on AVX-512 BF16).
 golden-model: install
 	$(PY) -m dreamer4 golden train --export checkpoints/$(PROFILE)
 
