@@ -82,14 +82,15 @@ dynamics-vs-copy: install
 # The golden world model (recipes/golden.yaml, docs/dynamics.md "The golden model"): both domains' data,
 # one tokenizer, then dynamics seed 0 (diffusion-forcing pretraining, shortcut finetuning), scored per
 # domain → results/dynamics/$(PROFILE)/golden/seed0/, exported with its cards to checkpoints/$(PROFILE)/.
-# Resumable. `make golden-seeds` trains and scores the recipe's other seeds on the same tokenizer, then the
+# Resumable. `make golden-seeds` trains and scores the recipe's other seeds on the same tokenizer (the shipped
+# bundle's where it is the recipe's, so a fresh clone on any CPU kind skips training one), then the
 # no-action control of seed 0 (results/dynamics/$(PROFILE)/golden/seed0-no_actions/; ≈ 1.5 h per model on AVX2, ≈ 40 min on AVX-512 BF16).
 golden-model: install
 	$(PY) -m dreamer4 golden train --export checkpoints/$(PROFILE)
 
 golden-seeds: install
-	$(PY) -m dreamer4 golden train --seeds 1 2
-	$(PY) -m dreamer4 golden train --control no_actions --seeds 0
+	$(PY) -m dreamer4 golden train --seeds 1 2 --tokenizer-from checkpoints/$(PROFILE)
+	$(PY) -m dreamer4 golden train --control no_actions --seeds 0 --tokenizer-from checkpoints/$(PROFILE)
 
 # The design cascade (tab:ablations): every row at the spec's seeds, an equal FLOP budget per row;
 # resumable, finished (row, seed) pairs are skipped. RESULTS=DIR reproduces into DIR.

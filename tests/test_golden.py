@@ -75,6 +75,29 @@ def test_rerun_skips_every_stage(trained, capsys):
     assert "tokenizer →" not in out and "pretrain →" not in out and "eval " not in out
 
 
+def test_a_fresh_checkout_reuses_the_bundles_tokenizer_and_reproduces_the_seed(trained, tmp_path, capsys):
+    """`--tokenizer-from BUNDLE` on empty runs: no tokenizer training, the same latents, and seed 0 trained on
+    them scores exactly as the bundle's own seed; another tokenizer stage is not reused, and says why."""
+    import numpy as np
+
+    root, _, scores = trained
+    capsys.readouterr()
+    again = G.run(_recipe(tmp_path), results=tmp_path / "results", tokenizer_from=root / "bundle")
+    out = capsys.readouterr().out
+    assert "tokenizer ←" in out and "tokenizer →" not in out
+    assert again[0] == scores[0]
+    record = json.loads((tmp_path / "runs/tokenizer/results.json").read_text())
+    assert record["unpacked_from"]["sha256"] == load_world_model(root / "bundle").cards["tokenizer"]["sha256"]
+    latents = sorted((tmp_path / "runs/latents").rglob("*.npy"))
+    assert latents and all(np.array_equal(np.load(f), np.load(root / "runs/latents" / f.relative_to(
+        tmp_path / "runs/latents"))) for f in latents)
+    other = tmp_path / "other"
+    other.mkdir()
+    G.shared_stages(G.load_recipe(_recipe(other, tokenizer=["train.steps=5"])), tokenizer_from=root / "bundle")
+    out = capsys.readouterr().out
+    assert "not reused: config hash" in out and "tokenizer →" in out
+
+
 def test_a_control_trains_beside_the_seed_hides_every_action_and_is_never_exported(trained):
     root, recipe, scores = trained
     control = G.run(recipe, seeds=[0], results=root / "results", control="no_actions")

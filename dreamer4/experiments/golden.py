@@ -6,7 +6,8 @@ Stages (each resumable; a finished one is skipped — the training functions kee
 checkpoints and `results.json`):
 1. data: contractor episodes of every recipe domain into one folder (`collect`, per domain);
 2. tokenizer: one tokenizer on all of it, at the recipe's first seed — every dynamics seed shares it
-   (seeds of the recipe are dynamics seeds: `make golden-seeds`);
+   (seeds of the recipe are dynamics seeds: `make golden-seeds`, which takes the shipped bundle's
+   tokenizer where it is this stage's: `--tokenizer-from`);
 3. latents: the dataset encoded by that tokenizer;
 4. pretrain: dynamics with the `pretrain` overrides (diffusion forcing), `seed=S`;
 5. finetune: the same model continued with the `finetune` overrides (shortcut forcing), from the
@@ -157,8 +158,35 @@ def _trained(run_dir: Path, cfg: Config) -> bool:
             and json.loads(path.read_text()).get("config_hash") == config_hash(cfg))
 
 
-def shared_stages(recipe: Recipe) -> Paths:
-    """Data (every domain), tokenizer and latents, at the recipe's first seed."""
+def reuse_tokenizer(bundle: Path, paths: Paths, cfg: Config) -> bool:
+    """Unpack a bundle's tokenizer as this recipe's tokenizer run when it is that stage's model: the
+    same config hash, trained on data of the same checksum. Seeds trained later (`make golden-seeds`)
+    then share the shipped model's tokenizer on any machine, and a fresh machine skips its training."""
+    from dreamer4.data.episodes import Dataset
+    from dreamer4.experiments.measure import dataset_checksum
+    from dreamer4.io import atomic_write_json
+    from dreamer4.records import config_hash
+    from dreamer4.world_model import load_tokenizer_part, unpack_run
+
+    module, _, card = load_tokenizer_part(bundle, cfg.profile)
+    want = {"config hash": config_hash(cfg), "data checksum": dataset_checksum(Dataset.open(paths.data))}
+    have = {"config hash": card.get("config_hash"), "data checksum": card.get("data_checksum")}
+    if have != want:
+        _log(f"tokenizer of {str(bundle)!r} not reused: " + "; ".join(
+            f"{k} {have[k]!r} ≠ the recipe's {want[k]!r}" for k in want if have[k] != want[k]))
+        return False
+    unpack_run(paths.tokenizer, cfg, module, card["steps"])
+    atomic_write_json(paths.tokenizer / "results.json", {
+        "config_hash": card["config_hash"], "steps": card["steps"], "train_time_s": card.get("train_time_s"),
+        "provenance": (card.get("trained") or {}).get("provenance"),
+        "unpacked_from": {"bundle": str(bundle), "sha256": card["sha256"]}})
+    _log(f"tokenizer ← {str(bundle)!r} (config hash {card['config_hash']}, sha256 {card['sha256'][:12]})")
+    return True
+
+
+def shared_stages(recipe: Recipe, tokenizer_from: str | Path | None = None) -> Paths:
+    """Data (every domain), tokenizer and latents, at the recipe's first seed. `tokenizer_from`: a
+    bundle whose tokenizer is used instead of training one, if it is this stage's (`reuse_tokenizer`)."""
     from dreamer4.data.collect import collect
     from dreamer4.train.encode import encode_dataset
     from dreamer4.train.tokenizer import train_tokenizer
@@ -169,6 +197,8 @@ def shared_stages(recipe: Recipe) -> Paths:
         _log(f"data: {domain} → {paths.data}")
         collect(tok_cfg, out=paths.data, domain=domain)
     t0 = time.perf_counter()
+    if not _trained(paths.tokenizer, tok_cfg) and tokenizer_from is not None:
+        reuse_tokenizer(Path(tokenizer_from), paths, tok_cfg)
     if not _trained(paths.tokenizer, tok_cfg):
         _log(f"tokenizer → {paths.tokenizer}")
         train_tokenizer(tok_cfg, run_dir=paths.tokenizer, data_dir=paths.data)
@@ -253,9 +283,11 @@ def export(recipe: Recipe, seed: int, paths: Paths, scores: dict, out: Path) -> 
 
 
 def run(recipe_path: str | Path = RECIPE, seeds: list[int] | None = None, export_to: str | Path | None = None,
-        results: str | Path = "results", control: str | None = None) -> dict:
+        results: str | Path = "results", control: str | None = None,
+        tokenizer_from: str | Path | None = None) -> dict:
     """`dreamer4 golden train`: shared stages, then each seed (train, eval); export the first.
-    `control`: train and score that control of each seed instead (never exported)."""
+    `control`: train and score that control of each seed instead (never exported).
+    `tokenizer_from`: a bundle whose tokenizer stands in for training one (`reuse_tokenizer`)."""
     recipe = load_recipe(recipe_path)
     if control is not None and control not in recipe.controls:
         raise ConfigError(f"recipe {str(recipe.path)!r} has no control {control!r} "
@@ -264,7 +296,7 @@ def run(recipe_path: str | Path = RECIPE, seeds: list[int] | None = None, export
         raise ConfigError(f"--control {control} is never exported: drop --export")
     seeds = recipe.seeds[:1] if seeds is None else seeds
     t0 = time.perf_counter()
-    shared_stages(recipe)
+    shared_stages(recipe, tokenizer_from)
     _log(f"shared stages done in {time.perf_counter() - t0:.0f}s")
     out = {}
     for seed in seeds:
@@ -294,7 +326,10 @@ def add_parser(sub) -> None:
     t.add_argument("--results", default="results", help="results root (default: %(default)s)")
     t.add_argument("--control", default=None, metavar="NAME",
                    help="train and score the recipe's control NAME of each seed instead (e.g. no_actions)")
-    t.set_defaults(func=lambda a: run(a.recipe, a.seeds, a.export, a.results, a.control))
+    t.add_argument("--tokenizer-from", default=None, metavar="BUNDLE",
+                   help="use this bundle's tokenizer (e.g. checkpoints/small) when no tokenizer is trained yet and "
+                        "it is the recipe's (same config hash and data checksum); else train one")
+    t.set_defaults(func=lambda a: run(a.recipe, a.seeds, a.export, a.results, a.control, a.tokenizer_from))
     tab = p.add_parser("table", help="every scored seed and control: gains over seeds, controls paired by window")
     tab.add_argument("--profile", default="small")
     tab.add_argument("--results", default="results", help="results root (default: %(default)s)")
