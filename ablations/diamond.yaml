@@ -19,14 +19,21 @@
 #   rewards, too few to decide the ×2 goal); training and the played episodes are v3's.
 #   Sitting 17 added the A/B rows wm_bc_weighted / dreamer4_weighted and their claim (before they ran);
 #   the other rows and the protocol are unchanged, so the version stays.
-version: 4
+# v5 (sitting 19): Phase 2 trains 3,200 steps at small (was 800: the sitting-18 probes lifted BC's Crafter
+#   score ×2.1–2.5 at 3,200, and at 800 every "later milestone" was 0% in every row, so the WM+BC > BC
+#   claims could not be decided at any S); the world-model rows start from golden model v3. The reward-data
+#   A/B rows (the paper's mixture, the weighted mixture) and their claims are dropped: decided at v4, S = 3
+#   (docs/agent.md, session 17: play does not separate them; the weighted head is the calibrated one
+#   teacher-forced), and without them one seed of every row fits ≈ 90 min on the two cores. The evaluation
+#   protocol is v1's.
+version: 5
 experiment: diamond
 description: >-
   Offline diamond challenge on Crafter: behavioural cloning from scratch and on the world model, with
   and without task input, and imagination training (Dreamer 4), from pixels on unseen worlds.
 # Every row. reward_items uniform: the reward head on the uniform half of the paper's 50/50 mixture (a
 # departure, docs/departures.md `reward_uniform_items`: the relevant half, one task event per window,
-# taught the head ×8 the data's reward rate and imagination ×6); the mixture itself is the A/B row.
+# taught the head ×8 the data's reward rate and imagination ×6); the mixture itself was the A/B row up to v4.
 # continuation: the continuation head for c_t of eq:val (a departure, docs/departures.md
 # `continuation_head`), with the weaker-player episodes that give it deaths to learn from (the
 # contractor's data has 16 deaths in 57 train episodes at small), half of their windows at an episode's
@@ -39,13 +46,13 @@ base: {agent.reward_items: uniform, agent.continuation: true, agent.extra_source
 profiles:
   small: {diamond.episodes: 64, diamond.world_model: golden, train.threads: 1}
 # Training budgets per profile and phase (steps, fixed before the run: results depend on config, seed
-# and code only). small: one seed of every row ≈ 90 min on one core (docs/agent.md "Time").
+# and code only). small: one seed of every row ≈ 90 min as two one-thread processes (docs/agent.md "Time").
 # smoke: a few short weaker-player episodes (random play dies after ~170 steps).
 training:
   smoke:
     agent: {agent.extra_episodes: 4, agent.extra_length: 400}
   small:
-    agent: {train.steps: 800}
+    agent: {train.steps: 3200}
     imagine: {train.steps: 300}
 # Training seeds of every learned row (seed = loader.seed = S); reference rows are played once.
 seeds: [0, 1, 2]
@@ -83,31 +90,13 @@ rows:
     kind: imagine           # Phase 3 (imagination RL) from the `from` row's Phase 2 checkpoint
     paper: Dreamer 4
     from: wm_bc
-  # A/B rows of our choices (not paper columns): c_t ≡ 1 in imagination (the Phase 2 run is wm_bc's,
-  # its continuation head unused), and the reward head on the paper's whole mixture.
+  # A/B row of our choices (not a paper column): c_t ≡ 1 in imagination (the Phase 2 run is wm_bc's,
+  # its continuation head unused).
   - id: dreamer4_nocont
     name: Dreamer 4 (c_t = 1)
     kind: imagine
     from: wm_bc
     overrides: {agent.continuation: false, agent.extra_source: none}
-  - id: wm_bc_mixture
-    name: WM+BC (reward on mixture)
-    kind: agent
-    overrides: {agent.reward_items: all}
-  - id: dreamer4_mixture
-    name: Dreamer 4 (reward on mixture)
-    kind: imagine
-    from: wm_bc_mixture
-  # The whole mixture again, each item weighted by p_uniform / p_mixture of its window and task
-  # (`agent.reward_items: weighted`): the uniform half's expected loss with ~×8 its reward events.
-  - id: wm_bc_weighted
-    name: WM+BC (reward on weighted mixture)
-    kind: agent
-    overrides: {agent.reward_items: weighted}
-  - id: dreamer4_weighted
-    name: Dreamer 4 (reward on weighted mixture)
-    kind: imagine
-    from: wm_bc_weighted
 # Claims of §4.1 checked on our numbers, decided by dreamer4/report/claims.py from per-seed values: the
 # ratio better / worse with its 95% interval over the training seeds (paired t on logs when the rows
 # correlate, else Welch); `expect` and `tolerance` are the rule, fixed before the run. Per-seed values:
@@ -160,22 +149,6 @@ claims:
     kind: survival
     better: dreamer4
     worse: dreamer4_nocont
-    expect: increase
-    tolerance: 0.0
-  - id: reward_uniform_success
-    name: "A/B: reward head on the uniform half beats the paper's mixture (Dreamer 4 success)"
-    kind: success
-    better: dreamer4
-    worse: dreamer4_mixture
-    milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
-    expect: increase
-    tolerance: 0.0
-  - id: reward_weighted_success
-    name: "A/B: reward head on the importance-weighted mixture beats the uniform half (Dreamer 4 success)"
-    kind: success
-    better: dreamer4_weighted
-    worse: dreamer4
-    milestones: [log, crafting_table, wooden_pickaxe, cobblestone, stone_pickaxe, iron_ore, furnace, iron_pickaxe, diamond]
     expect: increase
     tolerance: 0.0
 # Crafter's own scoreboard (reference only; a different protocol: 1M online env steps, success rates over

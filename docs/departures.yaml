@@ -364,8 +364,8 @@ departures:
       task's events, so the mixture teaches the head about ×8 the data's reward rate at small; our small
       heads learn that rate rather than where rewards happen. WM+BC seed 0 (docs/agent.md): imagined reward
       ×6.0 of the data's with the mixture, ×0.37 on the uniform half; Dreamer 4's imagined reward in RL
-      0.19 → 0.006 per step (data 0.004). The paper's mixture (`all`) is the A/B row of
-      ablations/diamond.yaml; BC from scratch (relevant items only) keeps `all`. Spec v3, S = 3: Dreamer 4's
+      0.19 → 0.006 per step (data 0.004). The paper's mixture (`all`) was the A/B row of
+      ablations/diamond.yaml up to spec v4; BC from scratch (relevant items only) keeps `all`. Spec v3, S = 3: Dreamer 4's
       imagined reward ×0.50 / ×2.0 / ×0.75 of the data's (the mixture's row: 0.20–0.35 per step, ×50–90);
       success uniform / mixture ×0.90 [0.73, 1.11] (inconclusive). Spec v4 (256 calibration windows, 37
       recorded rewards), S = 3: the uniform half under-predicts teacher-forced (×0.24 / ×0.63 / ×0.33), the
@@ -380,8 +380,8 @@ departures:
     paper: >-
       Reward modelling on the 50% uniform / 50% task-relevant mixture, unweighted (§4.1 "Data mixture").
     ours: >-
-      `agent.reward_items: weighted` (rows wm_bc_weighted / dreamer4_weighted of ablations/diamond.yaml,
-      not the default): the relevant sampler's probability of each (window, task) is known in closed form
+      `agent.reward_items: weighted` (rows wm_bc_weighted / dreamer4_weighted of ablations/diamond.yaml up to
+      spec v4, not the default): the relevant sampler's probability of each (window, task) is known in closed form
       (`SequenceLoader.mixture_weight`, tested against the sampler's law and against the uniform sampler's
       event rate), so the weighted loss has the uniform half's expectation — the data's reward rate —
       while the head sees every relevant item's event. Spec v4, S = 3 (docs/agent.md, session 17): teacher-

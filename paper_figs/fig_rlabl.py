@@ -29,7 +29,7 @@ from paper_figs.fig_rl import interval_note, protocol_note
 
 ROWS = ("bc", "wm_bc", "dreamer4")
 # drawn when present: Dreamer 4's colour, hatched
-AB_ROWS = {"dreamer4_nocont": "//", "dreamer4_mixture": "..", "dreamer4_weighted": "xx"}
+AB_ROWS = {"dreamer4_nocont": "//"}
 MILESTONES = ("crafting_table", "wooden_pickaxe", "stone_pickaxe", "iron_pickaxe")
 
 

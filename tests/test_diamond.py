@@ -61,7 +61,7 @@ def test_row_configs_compose_base_source_row_cli():
     # the reward head's items (uniform half) and the continuation head come from the spec's base
     c = S.row_config(spec, spec.row("wm_bc"), "small")
     assert (c.agent.reward_items, c.agent.continuation, c.agent.extra_source) == ("uniform", True, "random")
-    assert S.row_config(spec, spec.row("wm_bc_mixture"), "small").agent.reward_items == "all"
+    assert S.row_config(spec, spec.row("bc"), "small").agent.reward_items == "all"
     nocont = S.row_config(spec, spec.row("dreamer4_nocont"), "small")
     assert not nocont.agent.continuation and nocont.agent.reward_items == "uniform"
     # training budgets by phase reach the learned rows only, never the shared base (the world model's)
