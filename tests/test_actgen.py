@@ -538,6 +538,7 @@ def test_smoke_rerun_skips_current_rows(smoke_run):
     protocol = spec.protocol_at("smoke")
     assert current(records[0], row, spec, protocol) is None
     assert current(records[0], row, spec, {**protocol, "bootstrap": 5, "level": 0.9}) is None
-    assert "protocol changed" in current(records[0], row, spec, {**protocol, "windows": 5})
+    why = current(records[0], row, spec, {**protocol, "windows": 5})
+    assert why.startswith("protocol changed: windows ") and why.endswith(" → 5")  # only the key that changed
     assert "config changed" in current(records[0], resolve_actgen(spec, "smoke", ["seed=1"], check=False)[0],
                                        spec, protocol)

@@ -391,7 +391,15 @@ def current(record: dict | None, row: ResolvedRow, spec: ActgenSpec, protocol: d
     why = staleness(record, row, spec.spec)
     if why is None:
         measured = measured_protocol(protocol, row, spec)
-        if record.get("protocol") != measured:
-            why = f"protocol changed ({record.get('protocol')} → {measured})"
+        stored = record.get("protocol") or {}
+        changed = sorted(k for k in {*stored, *measured} if stored.get(k) != measured.get(k))
+        if changed:  # only the keys that differ: a whole protocol (stage hashes, sha256s) hides them
+            why = "protocol changed: " + "; ".join(
+                f"{k} {_brief(stored.get(k))} → {_brief(measured.get(k))}" for k in changed)
     return why
+
+
+def _brief(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "…"
 
