@@ -139,8 +139,11 @@ def _version(module: str) -> str | None:
 @functools.lru_cache(maxsize=None)
 def code_version() -> tuple[str | None, bool | None]:
     """(commit, dirty) of the checkout, read once per process: the CLI reads it at start, so a long
-    run records the code it started from, not whatever HEAD is when its results are written."""
-    status = _git("status", "--porcelain", "--untracked-files=no")
+    run records the code it started from, not whatever HEAD is when its results are written.
+    Dirty means a tracked file outside `results/` differs from the commit: results/ holds outputs only
+    (no computation reads them), so a run that follows another in one checkout — `make golden-seeds`
+    after `make golden-model` rewrote seed 0's tracked results — still names clean code."""
+    status = _git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results")
     return _git("rev-parse", "HEAD"), (bool(status) if status is not None else None)
 
 

@@ -191,6 +191,31 @@ def test_provenance_names_the_code_a_run_started_from(monkeypatch):
     C.code_version.cache_clear()
 
 
+def test_a_changed_result_file_leaves_the_code_clean_and_a_changed_source_file_does_not(tmp_path, monkeypatch):
+    """results/ holds outputs only: a second run in a checkout whose tracked results the first rewrote
+    (`make golden-seeds` after `make golden-model`) names clean code; any other change marks it dirty."""
+    import subprocess
+
+    from dreamer4 import records as C
+
+    git = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path,
+                                    check=True, capture_output=True)
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "r.json").write_text("1")
+    (tmp_path / "code.py").write_text("x = 1")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-qm", "c")
+    monkeypatch.setattr(C, "REPO_ROOT", tmp_path)
+    dirty = []
+    for path, text in (("results/r.json", "2"), ("code.py", "x = 2")):
+        (tmp_path / path).write_text(text)
+        C.code_version.cache_clear()
+        dirty.append(C.code_version()[1])
+    C.code_version.cache_clear()
+    assert dirty == [False, True]
+
+
 def test_results_stored_before_a_field_existed_still_compare_equal():
     """`canonical` drops fields added later (at their default) and execution-only ones, so a stored
     config without `dynamics.spatial_layout` matches today's config; one set away from it does not."""
