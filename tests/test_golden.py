@@ -154,11 +154,13 @@ def test_the_control_run_writes_the_seeds_table_with_the_paired_gap(trained):
     assert "seed0-no_actions/nether-sampled" in (base / "seeds.md").read_text()
 
 
-def _rollouts(gain: float, copy: list[float]) -> dict:
+def _rollouts(gain: float, copy: list[float], variance_x: float = 1.0) -> dict:
     model = [c + gain for c in copy]
     return {"continuation": {"psnr_gain_db": gain, "psnr_gain_ci95": [gain - 1, gain + 1],
                              "model": {"psnr": sum(model) / len(model), "psnr_per_window": model},
-                             "copy_last_frame": {"psnr": sum(copy) / len(copy), "psnr_per_window": copy}}}
+                             "copy_last_frame": {"psnr": sum(copy) / len(copy), "psnr_per_window": copy}},
+            "long_rollout": {"mse_last_quarter": 0.06, "unrelated_mse_last_quarter": 0.05, "bounded": True,
+                             "frame_statistics": {"ratio": {"variance": variance_x, "high_freq": 0.9}}}}
 
 
 def _write(root, name: str, record: dict) -> None:
@@ -174,7 +176,7 @@ def test_seeds_table_reports_the_mean_over_seeds_with_a_t_interval(tmp_path):
 
     copy = [20.0, 21.0, 19.0]
     for seed, gain in enumerate([0.5, 1.0, 2.1]):
-        _write(tmp_path, f"seed{seed}", _rollouts(gain, copy))
+        _write(tmp_path, f"seed{seed}", _rollouts(gain, copy, variance_x=1.4 if seed == 2 else 1.0))
     _write(tmp_path, "seed1-no_actions", _rollouts(-0.5, copy))  # 1.5 dB below seed 1 on every window
     write_table(tmp_path, "small")
     summary = json.loads((tmp_path / "dynamics/small/golden/seeds.json").read_text())
@@ -185,6 +187,10 @@ def test_seeds_table_reports_the_mean_over_seeds_with_a_t_interval(tmp_path):
     gap = summary["controls"]["seed1-no_actions/overworld-mean"]
     assert gap["gap_db"] == pytest.approx(1.5) and gap["ci95"] == pytest.approx([1.5, 1.5])
     assert gap["windows_model_better"] == 3
+    long = summary["rollouts"]["overworld-mean"]
+    assert long["0"]["error_x_unrelated"] == pytest.approx(1.2) and long["0"]["in_band"]
+    assert not long["2"]["in_band"]  # variance ×1.4 of the data's: outside the 0.7–1.3 band
+    assert "×1.40 / ×0.90 (outside band)" in (tmp_path / "dynamics/small/golden/seeds.md").read_text()
 
 
 def test_a_control_scored_on_other_windows_is_an_error(tmp_path):

@@ -8,6 +8,9 @@ Reads `<root>/dynamics/<profile>/golden/seed<S>[-<control>]/<domain>-<mode>/roll
   interval over the holdout windows (as `eval dynamics` stored it), then the mean over seeds with a
   t-interval over seeds (seed noise; `experiments.results.mean_interval`), so that the recipe is
   reported over its seeds, not by its best one;
+- per domain × sampler × seed: the 128-frame rollouts' last-quarter error as a multiple of an unrelated real
+  frame's (bounded at ≤ ×1.25) and their per-frame pixel variance and high-frequency energy as multiples of
+  the recorded frames' (issue 18's no-collapse band: 0.7–1.3×);
 - per control of a seed: the model minus its control on the same windows and generation noise (their
   copy-last-frame scores must agree window for window, else the records are not paired and it is an
   error), the mean per-window PSNR difference over the 16 steps with its paired-bootstrap interval.
@@ -26,6 +29,7 @@ from dreamer4.experiments.results import bootstrap_mean, mean_interval
 from dreamer4.io import atomic_write_json, atomic_write_text
 
 RUN = re.compile(r"^seed(\d+)(?:-(\w+))?$")
+NO_COLLAPSE_BAND = (0.7, 1.3)  # issue 18's goal for variance and high-frequency energy vs the data's
 
 
 def golden_dir(root: str | Path, profile: str) -> Path:
@@ -78,6 +82,7 @@ def summarize(runs: dict[tuple[int, str | None], dict[str, dict]]) -> dict:
                       "copy_psnr": [c["copy_last_frame"]["psnr"] for c in per_seed.values()],
                       "gain_db": gains, "gain_ci95_windows": [c["psnr_gain_ci95"] for c in per_seed.values()],
                       "gain_mean_db": mean, "gain_ci95_seeds": None if half is None else [mean - half, mean + half]}
+    rollouts = {key: {s: long_rollout(runs[(s, None)][key]) for s in seeds if key in runs[(s, None)]} for key in keys}
     controls = {}
     for (seed, control), recs in sorted(runs.items(), key=lambda kv: (kv[0][0], kv[0][1] or "")):
         if control is None or (seed, None) not in runs:
@@ -86,7 +91,19 @@ def summarize(runs: dict[tuple[int, str | None], dict[str, dict]]) -> dict:
             if key in runs[(seed, None)]:
                 controls[f"seed{seed}-{control}/{key}"] = control_gap(runs[(seed, None)][key], rec, seed,
                                                                      f"seed{seed}-{control}/{key}")
-    return {"seeds": seeds, "table": table, "controls": controls}
+    return {"seeds": seeds, "table": table, "rollouts": rollouts, "controls": controls}
+
+
+def long_rollout(record: dict) -> dict:
+    """The 128-frame rollouts of one record: error and frame statistics as multiples of their references."""
+    lr = record["long_rollout"]
+    ratio = lr["frame_statistics"]["ratio"]
+    lo, hi = NO_COLLAPSE_BAND
+    unrelated = lr["unrelated_mse_last_quarter"]  # 0 with one window (its "unrelated" frame is itself)
+    return {"error_x_unrelated": lr["mse_last_quarter"] / unrelated if unrelated > 0 else float("inf"),
+            "bounded": lr["bounded"],
+            "variance_x": ratio["variance"], "high_freq_x": ratio["high_freq"],
+            "in_band": all(lo <= ratio[k] <= hi for k in ("variance", "high_freq"))}
 
 
 def _ci(ci) -> str:
@@ -105,6 +122,17 @@ def render(summary: dict, profile: str) -> str:
         cells = {s: f"{g:+.2f} {_ci(ci)}" for s, g, ci in zip(row["seeds"], row["gain_db"], row["gain_ci95_windows"])}
         lines.append(f"| {key} | " + " | ".join(cells.get(s, "—") for s in seeds)
                      + f" | {row['gain_mean_db']:+.2f} {_ci(row['gain_ci95_seeds'])} |")
+    if summary.get("rollouts"):
+        lines += ["", f"128-frame rollouts (8 per domain and sampler; seeds {', '.join(map(str, seeds))}): last-quarter error × an unrelated real frame's "
+                  "(bounded: ≤ ×1.25 and no collapse), per-frame pixel variance × and high-frequency energy × the "
+                  f"recorded frames' (no-collapse band {NO_COLLAPSE_BAND[0]}–{NO_COLLAPSE_BAND[1]}×).", "",
+                  "| domain, sampler | " + " | ".join(f"seed {s}: error / variance / HF" for s in seeds) + " |",
+                  "|---|" + "---|" * len(seeds)]
+        for key, per_seed in summary["rollouts"].items():
+            cells = {s: f"×{r['error_x_unrelated']:.2f}{'' if r['bounded'] else ' (not bounded)'} / "
+                        f"×{r['variance_x']:.2f} / ×{r['high_freq_x']:.2f}{'' if r['in_band'] else ' (outside band)'}"
+                     for s, r in per_seed.items()}
+            lines.append(f"| {key} | " + " | ".join(cells.get(s, "—") for s in seeds) + " |")
     if summary["controls"]:
         lines += ["", "Controls: model − control on the same windows and generation noise, mean 16-step PSNR per "
                   "window (dB), 95% paired-bootstrap interval over windows.", "",
