@@ -154,6 +154,14 @@ def test_the_control_run_writes_the_seeds_table_with_the_paired_gap(trained):
     assert "seed0-no_actions/nether-sampled" in (base / "seeds.md").read_text()
 
 
+def test_a_control_alone_under_a_results_root_is_scored_without_a_seeds_table(trained, capsys):
+    root, recipe, _ = trained
+    G.run(recipe, seeds=[0], results=root / "elsewhere", control="no_actions")  # trained already: scores only
+    base = root / "elsewhere/dynamics/smoke/golden"
+    assert (base / "seed0-no_actions/nether-sampled/rollouts.json").is_file() and not (base / "seeds.md").exists()
+    assert "no seeds table" in capsys.readouterr().out
+
+
 def _rollouts(gain: float, copy: list[float], variance_x: float = 1.0) -> dict:
     model = [c + gain for c in copy]
     return {"continuation": {"psnr_gain_db": gain, "psnr_gain_ci95": [gain - 1, gain + 1],

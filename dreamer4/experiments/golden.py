@@ -309,9 +309,12 @@ def run(recipe_path: str | Path = RECIPE, seeds: list[int] | None = None, export
         if export_to is not None and seed == seeds[0]:
             export(recipe, seed, paths, out[seed], Path(export_to))
             _log(f"seed {seed}: exported → {export_to}")
-    from dreamer4.report.golden import write_table
+    from dreamer4.report.golden import load_runs, write_table
 
-    _log(f"done in {time.perf_counter() - t0:.0f}s; seeds table → {write_table(results, recipe.raw['profile'])}")
+    if any(c is None for _, c in load_runs(results, recipe.raw["profile"])):
+        _log(f"done in {time.perf_counter() - t0:.0f}s; seeds table → {write_table(results, recipe.raw['profile'])}")
+    else:  # only a control under this root (e.g. --results outside the checkout): its seed is scored elsewhere
+        _log(f"done in {time.perf_counter() - t0:.0f}s; no seeds table: {results} holds no scored seed beside the control")
     return out
 
 
