@@ -9,7 +9,6 @@ TOKENIZER, LATENTS, DATA (as tools/dynamics_step1_by_action.py) and DOMAINS (def
 The windows (128 per domain, 8 context frames), batch and generation seed (`seed`) are `evaluate_dynamics`'s, so
 the PSNR printed beside each row reproduces the card's (a check that these are the scored frames). N = 128 clips per set against 400-dim features: the covariance is
 rank-deficient, so FVD here is comparable only between rows of this table (same N, same windows)."""
-import json
 import os
 import sys
 import time
@@ -21,8 +20,8 @@ import torch
 from dreamer4.config_load import load_config
 from dreamer4.data.episodes import Dataset
 from dreamer4.experiments.measure import load_dynamics
-from dreamer4.io import atomic_write_json
 from dreamer4.experiments.windows import ceiling_pixels, generate_pixels, holdout_windows
+from dreamer4.io import atomic_write_json
 from dreamer4.metrics.fvd import I3DFeatures, FVDStats, fvd_from_stats, kvd
 from dreamer4.metrics.image import psnr
 from dreamer4.metrics.palette import BINS, palette_kept, references
