@@ -24,11 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamer4.envs.tasks import MILESTONES
-from dreamer4.experiments.diamond_report import achievement_rates, crafter_score
+from dreamer4.experiments.diamond_report import achievement_rates, crafter_score, milestone_fraction
+from dreamer4.experiments.diamond_spec import SPEC, load_spec
 
-LATER = ("cobblestone", "stone_pickaxe", "iron_ore", "furnace", "iron_pickaxe", "diamond")
-ALL = ("log", "crafting_table", "wooden_pickaxe") + LATER
+_CLAIMS = {c["id"]: c for c in load_spec(SPEC).claims}
+LATER = tuple(_CLAIMS["wm_bc_later"]["milestones"])  # the spec's success claims' milestone lists
+ALL = tuple(_CLAIMS["dreamer4_success"]["milestones"])
 DEFAULT_ACHIEVEMENTS = ("collect_wood", "place_table", "make_wood_pickaxe", "collect_stone", "make_stone_pickaxe")
 
 
@@ -42,12 +43,6 @@ def load_episodes(path: Path) -> tuple[dict, dict[int, dict]]:
     if not isinstance(episodes, list) or not episodes:
         raise SystemExit(f"{path}: no 'episodes_detail' list (expected a diamond seed file)")
     return record, {int(e["seed"]): e for e in episodes}
-
-
-def milestone_fraction(episodes: list[dict], names: tuple[str, ...]) -> float:
-    """Mean over episodes of the fraction of `names` reached (the spec's success claims' statistic)."""
-    mapped = [m.name for m in MILESTONES if m.mapped and m.name in names]
-    return float(np.mean([sum(e["milestones"][m] is not None for m in mapped) / len(mapped) for e in episodes]))
 
 
 def statistics_of(episodes: list[dict], achievements: tuple[str, ...]) -> dict[str, float]:

@@ -373,7 +373,8 @@ def goal_lines(results: dict[str, dict], row: str = "dreamer4") -> list[str]:
 # --------------------------------------------------------------------------- claims
 
 
-def _fraction(episodes: list[dict], milestones: Sequence[str]) -> float:
+def milestone_fraction(episodes: list[dict], milestones: Sequence[str]) -> float:
+    """Mean over episodes of the fraction of `milestones` reached (the success claims' per-seed value)."""
     return statistics.fmean(sum(e["milestones"][m] is not None for m in milestones) / len(milestones)
                             for e in episodes)
 
@@ -402,7 +403,7 @@ def claim_values(claim: dict, seeds: dict[str, dict[int, dict]], min_success: fl
         for s in common:
             eps = have[r][s]["episodes_detail"]
             if kind == "success":
-                v = _fraction(eps, claim["milestones"])
+                v = milestone_fraction(eps, claim["milestones"])
             elif kind == "speed":
                 v = statistics.fmean(statistics.fmean(_reached(eps, m, min_success)) for m in info["shared"])
             elif kind == "survival":
